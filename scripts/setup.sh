@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# One command sets up a fresh machine: system packages, a virtual environment in .venv, perfcap in it.
+# Idempotent: a second run installs only what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+APT_PACKAGES=(ffmpeg espeak-ng libespeak-ng1 flite sox)
+missing=()
+for p in "${APT_PACKAGES[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+[ -f scripts/setup-extra.sh ] && bash scripts/setup-extra.sh
+
+[ -x .venv/bin/python ] || python3.11 -m venv .venv 2>/dev/null || python3 -m venv .venv
+PIP=".venv/bin/pip"
+# torch first, pinned: the CPU build that lies on this disk (an open range would pull a CUDA build).
+.venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
+$PIP install -q -e ".[dev]"
+echo "perfcap is set up: activate with 'source .venv/bin/activate' or run .venv/bin/perfcap"

@@ -1,0 +1,5 @@
+import sys
+
+from perfcap.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Thin command-line modules: parse arguments, call the library, print results."""
