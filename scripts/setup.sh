@@ -14,7 +14,8 @@ if [ ${#missing[@]} -gt 0 ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 fi
-[ -f scripts/setup-extra.sh ] && bash scripts/setup-extra.sh
+# Per-stage system setup (extra apt sources, voices, ...): each stage owns one file here.
+for f in scripts/setup.d/*.sh; do [ -f "$f" ] && bash "$f"; done
 
 [ -x .venv/bin/python ] || python3.11 -m venv .venv 2>/dev/null || python3 -m venv .venv
 PIP=".venv/bin/pip"
