@@ -1,1 +1,1 @@
-"""Shared animation core: rotations, skeletons and forward kinematics, BVH, curves, filters, io."""
+"""Shared animation core: rotations, skeletons and forward kinematics, BVH, filters, io."""

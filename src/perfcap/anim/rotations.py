@@ -1,0 +1,179 @@
+"""Rotations as tiny pure functions on arrays, batched over leading axes.
+
+Conventions (the whole project uses them):
+- quaternions ``[..., 4]`` as ``(w, x, y, z)``, unit norm;
+- rotation matrices ``[..., 3, 3]`` acting on column vectors: ``v' = R @ v``;
+- Euler angles ``[..., 3]`` in radians, listed in the order of ``order`` (e.g. ``"ZXY"``), intrinsic:
+  ``R = R_Z(a0) @ R_X(a1) @ R_Y(a2)``, the BVH convention for ``CHANNELS Zrotation Xrotation Yrotation``;
+- 6D ``[..., 6]``: the first two columns of the matrix (Zhou et al. 2019), ``[c0, c1]``.
+
+Numpy functions take numpy arrays; the ``*_torch`` ones are the differentiable twins used in training.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+
+def _check_order(order: str) -> str:
+    order = order.upper()
+    if len(order) != 3 or set(order) - set("XYZ") or order[0] == order[1] or order[1] == order[2]:
+        raise ValueError(f"bad Euler order {order!r}: three of X, Y, Z, no axis twice in a row")
+    return order
+
+
+# ---------------------------------------------------------------- quaternions (numpy)
+
+def quat_normalize(q: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), eps)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def quat_inv(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v [..., 3]`` by quaternions ``q [..., 4]``."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def quat_from_axis_angle(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    half = 0.5 * np.asarray(angle_rad)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Geodesic angle in radians between rotations ``a`` and ``b`` ``[..., 4]`` (sign-invariant)."""
+    d = np.abs(np.sum(quat_normalize(a) * quat_normalize(b), axis=-1))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    q = quat_normalize(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def mat_to_quat(m: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``[..., 3, 3]`` to quaternions ``[..., 4]`` with ``w >= 0``."""
+    shape = m.shape[:-2]
+    xyzw = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()
+    q = xyzw[:, [3, 0, 1, 2]]
+    q = np.where(q[:, :1] < 0, -q, q)
+    return q.reshape(shape + (4,))
+
+
+# ---------------------------------------------------------------- Euler (any order)
+
+def euler_to_quat(angles_rad: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles ``[..., 3]`` (radians, listed in ``order``) to quaternions ``[..., 4]``."""
+    order = _check_order(order)
+    axes = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
+    q = quat_from_axis_angle(axes[order[0]], angles_rad[..., 0])
+    q = quat_mul(q, quat_from_axis_angle(axes[order[1]], angles_rad[..., 1]))
+    return quat_mul(q, quat_from_axis_angle(axes[order[2]], angles_rad[..., 2]))
+
+
+def euler_to_mat(angles_rad: np.ndarray, order: str) -> np.ndarray:
+    return quat_to_mat(euler_to_quat(angles_rad, order))
+
+
+def mat_to_euler(m: np.ndarray, order: str) -> np.ndarray:
+    """Rotation matrices ``[..., 3, 3]`` to intrinsic Euler angles ``[..., 3]`` in radians."""
+    order = _check_order(order)
+    shape = m.shape[:-2]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gimbal lock: scipy warns and still returns a valid solution
+        e = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_euler(order)
+    return e.reshape(shape + (3,))
+
+
+def quat_to_euler(q: np.ndarray, order: str) -> np.ndarray:
+    return mat_to_euler(quat_to_mat(q), order)
+
+
+# ---------------------------------------------------------------- 6D and orthogonalization
+
+def mat_to_sixd(m: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` to ``[..., 6]``: first column then second column."""
+    return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
+
+
+def sixd_to_mat(d: np.ndarray) -> np.ndarray:
+    """``[..., 6]`` to rotation matrices by Gram-Schmidt."""
+    a, b = d[..., :3], d[..., 3:]
+    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
+    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    c2 = np.cross(c0, c1)
+    return np.stack([c0, c1, c2], axis=-1)
+
+
+def mat_orthogonalize(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each ``[..., 3, 3]`` matrix, by SVD with ``det = +1``."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    u = u.copy()
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
+
+
+def mat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Geodesic angle in radians between rotation matrices ``[..., 3, 3]``."""
+    tr = np.einsum("...ij,...ij->...", a, b)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+# ---------------------------------------------------------------- torch twins
+
+def quat_to_mat_torch(q: torch.Tensor) -> torch.Tensor:
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def sixd_to_mat_torch(d: torch.Tensor) -> torch.Tensor:
+    a, b = d[..., :3], d[..., 3:]
+    c0 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b = b - (c0 * b).sum(-1, keepdim=True) * c0
+    c1 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return torch.stack([c0, c1, torch.linalg.cross(c0, c1)], dim=-1)
+
+
+def mat_from_axis_angle_torch(aa: torch.Tensor) -> torch.Tensor:
+    """Axis-angle vectors ``[..., 3]`` (radians) to matrices ``[..., 3, 3]`` (Rodrigues)."""
+    angle = aa.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    axis = aa / angle
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(aa.shape[:-1] + (3, 3))
+    s, c = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(k.shape)
+    return eye + s * k + (1 - c) * (k @ k)
