@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gzip
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from perfcap.anim.io import atomic_path
 from perfcap.anim.skeleton import Skeleton
 from perfcap.errors import PerfcapError
 
+_MOTION_RE = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
 _CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 
 
@@ -132,9 +134,11 @@ def read_bvh(path: str | os.PathLike) -> Bvh:
     """Read a ``.bvh`` or ``.bvh.gz`` file. Errors name the file and the line."""
     path = Path(path)
     text = _open_text(path)
-    head, sep, motion_text = text.partition("MOTION")
-    if not sep:
-        raise PerfcapError(f"{path}: no MOTION section (not a BVH file, or truncated in the hierarchy)")
+    m = _MOTION_RE.search(text)
+    if m is None:
+        last = max(1, len(text.rstrip().split("\n")))
+        raise PerfcapError(f"{path}: line {last}: no MOTION section (not a BVH file, or truncated in the hierarchy)")
+    head, motion_text = text[:m.start()], text[m.end():]
     tokens = head.split()
     line_of = _token_lines(head)
     if not tokens or tokens[0] != "HIERARCHY":
@@ -232,7 +236,8 @@ def read_bvh(path: str | os.PathLike) -> Bvh:
         else:
             raise err(f"unexpected token {t!r}")
     if stack:
-        raise PerfcapError(f"{path}: hierarchy not closed ({len(stack)} '{{' without '}}')")
+        raise PerfcapError(f"{path}: line {head.count(chr(10)) + 1}: hierarchy not closed before MOTION "
+                           f"({len(stack)} '{{' without '}}')")
     if not names:
         raise PerfcapError(f"{path}: no joints in the hierarchy")
 
@@ -266,19 +271,26 @@ def _parse_motion(path: Path, text: str, n_channels: int, first_line: int) -> tu
     except ValueError:
         bad = _first_bad_line(body)
         raise PerfcapError(f"{path}: line {first_line + 3 + bad[0]}: not a number: {bad[1]!r}") from None
-    expected = n_frames * n_channels
-    if values.size != expected:
-        got = values.size / max(n_channels, 1)
-        raise PerfcapError(
-            f"{path}: motion has {values.size} values, expected {n_frames} frames x {n_channels} channels "
-            f"= {expected} (file truncated or channel count wrong; {got:.1f} frames found)"
-        )
+    if values.size != n_frames * n_channels:
+        raise _size_error(path, body, n_frames, n_channels, first_line)
     motion = values.reshape(n_frames, n_channels)
     bad = ~np.isfinite(motion)
     if bad.any():
         f, c = np.argwhere(bad)[0]
         raise PerfcapError(f"{path}: line {first_line + 3 + f}: frame {f}, channel {c} is {motion[f, c]}")
     return n_frames, frame_time, motion
+
+
+def _size_error(path: Path, body: str, n_frames: int, n_channels: int, first_line: int) -> PerfcapError:
+    """The error for a motion section whose value count is wrong, naming the first line that is off."""
+    rows = [(k, len(line.split())) for k, line in enumerate(body.split("\n")) if line.strip()]
+    for r, (k, n) in enumerate(rows):
+        if n != n_channels:
+            hint = "file truncated" if r == len(rows) - 1 and n < n_channels else "channel count wrong"
+            return PerfcapError(f"{path}: line {first_line + 3 + k}: frame {r} has {n} values, expected "
+                                f"{n_channels} channels ({hint})")
+    return PerfcapError(f"{path}: line {first_line + 1}: 'Frames: {n_frames}' but the motion has {len(rows)} "
+                        f"frames of {n_channels} channels (file truncated?)")
 
 
 def _first_bad_line(body: str) -> tuple[int, str]:
