@@ -1,0 +1,236 @@
+"""Training data: TTS audio with known phoneme timings, paired with the rules-based curves, cached on disk.
+
+Voices: espeak-ng languages x variants (``en-us+f3``...) and MBROLA voices (exact durations), English,
+Spanish and Portuguese. Speaking rate and pitch are drawn per utterance; sentences come from the fortune
+corpora (fortunes, fortunes-es, fortunes-br) with the word lists as a fallback. Whole voices are held out
+for validation (:data:`VAL_VOICES`): a voice is the engine + language + variant, and held-out variants
+and MBROLA voices never appear in training, in any language.
+
+Cache layout (``out/``): ``train/shard_NNNN.npz`` and ``val/shard_NNNN.npz``, each with ``audio`` (int16,
+16 kHz, utterances concatenated), ``audio_off`` [n+1], ``curves`` (float16 ``[frames, N_CONTROLS]`` at 100 Hz,
+concatenated), ``curve_off`` [n+1] and ``meta`` (JSON per utterance: voice, language, text, phones).
+An existing shard is kept (the command resumes where it stopped).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import random
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from perfcap.errors import PerfcapError
+from perfcap.speech import audio as audio_mod
+from perfcap.speech import phonemes as ph
+from perfcap.speech.features import FPS, SR
+from perfcap.speech.rules import curves_from_phones
+
+FORTUNES = {
+    "en": ["/usr/share/games/fortunes/" + n for n in (
+        "fortunes", "literature", "wisdom", "people", "humorists", "science", "politics", "love", "work",
+        "food", "pets", "education", "riddles", "songs-poems", "platitudes", "miscellaneous", "men-women",
+        "goedel", "computers", "law", "medicine", "news", "sports", "kids", "magic", "cookie", "art")],
+    "es": sorted(glob.glob("/usr/share/games/fortunes/es/*.fortunes")) or ["/usr/share/games/fortunes/es"],
+    "pt": ["/usr/share/games/fortunes/brasil"],
+}
+WORDLISTS = {"en": "/usr/share/dict/american-english", "es": "/usr/share/dict/spanish",
+             "pt": "/usr/share/dict/portuguese"}
+
+ESPEAK_LANGS = {"en": ["en-us", "en", "en-gb-x-rp", "en-gb-scotland", "en-029", "en-gb-x-gbclan"],
+                "es": ["es", "es-419"], "pt": ["pt", "pt-br"]}
+TRAIN_VARIANTS = ["", "f1", "f2", "f3", "f5", "m1", "m2", "m4", "m5", "m6", "m7", "klatt", "klatt2",
+                  "klatt3", "Alex", "Alicia", "Andrea", "Annie", "adam", "anika", "aunty", "belinda",
+                  "benjamin", "david", "ed", "edward", "grandma", "iven", "iven3", "john", "linda", "max",
+                  "michel", "norbert", "paul", "pedro", "quincy", "rob", "robert", "steph", "travis",
+                  "victor", "zac", "Diogo", "Henrique", "Hugo", "Mario", "miguel", "pablo", "marcelo"]
+MBROLA_TRAIN = {"en": ["us1", "us3", "en1"], "es": ["es1", "mx2", "vz1"], "pt": ["br1", "br4", "pt1"]}
+# held out: whole voices, one or more per language
+VAL_VOICES = {
+    "en": ["espeak:en-us+f4", "espeak:en-gb+m3", "mbrola:us2"],
+    "es": ["espeak:es+f4", "mbrola:es2"],
+    "pt": ["espeak:pt-br+m3", "mbrola:br3"],
+}
+
+
+def sentences(language: str, limit: int = 20000, seed: int = 0) -> list[str]:
+    """Sentences (3..30 words) from the language's fortune files, or random word strings as a fallback."""
+    out: list[str] = []
+    for f in FORTUNES[language]:
+        try:
+            raw = Path(f).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            continue
+        for fortune in raw.split("\n%\n"):
+            lines = [ln for ln in fortune.splitlines() if not ln.strip().startswith("--")]
+            text = re.sub(r"\s+", " ", " ".join(lines)).strip()
+            if not text or re.search(r"[<>{}\[\]\\|@#$_=^~]|http", text):
+                continue
+            for s in re.split(r"(?<=[.!?])\s+", text):
+                if 3 <= len(s.split()) <= 30 and sum(c.isalpha() for c in s) > 0.7 * len(s.replace(" ", "")):
+                    out.append(s)
+    rng = random.Random(seed)
+    if len(out) < 200:
+        wl = Path(WORDLISTS[language])
+        if not wl.exists():
+            if out:
+                return out
+            raise PerfcapError(f"no {language} text corpus (fortunes or word list): run scripts/setup.sh")
+        words = [w for w in wl.read_text(errors="replace").split() if w.isalpha() and "'" not in w]
+        out += [" ".join(rng.choice(words) for _ in range(rng.randint(4, 12))) + "." for _ in range(2000)]
+    out = sorted(set(out))
+    rng.shuffle(out)
+    return out[:limit]
+
+
+def voices(split: str) -> list[tuple[str, str, str]]:
+    """``(language, engine, name)`` voices of a split (``"train"`` or ``"val"``); installed MBROLA only."""
+    held = {v for vs in VAL_VOICES.values() for v in vs}
+    out = []
+    if split == "val":
+        for lang, vs in VAL_VOICES.items():
+            for v in vs:
+                eng, name = v.split(":")
+                if eng == "espeak" or ph.mbrola_voice_path(name):
+                    out.append((lang, eng, name))
+        return out
+    for lang, langs in ESPEAK_LANGS.items():
+        for code in langs:
+            for var in TRAIN_VARIANTS:
+                name = f"{code}+{var}" if var else code
+                if f"espeak:{name}" not in held:
+                    out.append((lang, "espeak", name))
+    for lang, vs in MBROLA_TRAIN.items():
+        for v in vs:
+            if ph.mbrola_voice_path(v):
+                out.append((lang, "mbrola", v))
+    return out
+
+
+LANGUAGE_WEIGHTS = {"en": 0.45, "es": 0.275, "pt": 0.275}
+MBROLA_SHARE = 0.35  # MBROLA voices are concatenated human diphones: closer to real speech, drawn often
+
+
+def _draw_voice(vs: list[tuple[str, str, str]], rng: random.Random) -> tuple[str, str, str]:
+    lang = rng.choices(list(LANGUAGE_WEIGHTS), weights=list(LANGUAGE_WEIGHTS.values()))[0]
+    pool = [v for v in vs if v[0] == lang]
+    mb = [v for v in pool if v[1] == "mbrola"]
+    if mb and rng.random() < MBROLA_SHARE:
+        return rng.choice(mb)
+    return rng.choice([v for v in pool if v[1] == "espeak"] or pool)
+
+
+@dataclass
+class Utterance:
+    audio: np.ndarray  # float32 [samples] 16 kHz
+    curves: np.ndarray  # float32 [frames, N_CONTROLS] 100 Hz
+    meta: dict
+
+
+def synth_utterance(language: str, engine: str, voice: str, text: str, rng: random.Random) -> Utterance:
+    """One utterance: synthesize with random rate/pitch, pad with silence, rule curves at 100 Hz."""
+    if engine == "espeak":
+        rate, pitch, prange = rng.randint(110, 270), rng.randint(20, 80), rng.randint(20, 90)
+        a, sr, phones = ph.espeak_synth(text, voice, rate, pitch, prange)
+        params = {"rate": rate, "pitch": pitch, "range": prange}
+    else:
+        tempo, pitch = rng.uniform(0.8, 1.25), rng.uniform(0.8, 1.25)
+        a, sr, phones = ph.mbrola_synth(text, voice, tempo, pitch)
+        params = {"tempo": round(tempo, 3), "pitch": round(pitch, 3)}
+    a = audio_mod.resample(a, sr, SR)
+    # random leading/trailing silence
+    pre, post = rng.uniform(0, 0.4), rng.uniform(0, 0.4)
+    npre = int(pre * SR)
+    a = np.concatenate([np.zeros(npre, np.float32), a, np.zeros(int(post * SR), np.float32)])
+    phones = [ph.Phone(p.start + npre / SR, p.end + npre / SR, p.symbol) for p in phones]
+    dur = len(a) / SR
+    frames = len(a) // 160 + 1
+    curves = curves_from_phones(phones, FPS, frames / FPS)
+    peak = np.abs(a).max() + 1e-9
+    a = a / peak * rng.uniform(0.3, 0.95)
+    meta = {"language": language, "engine": engine, "voice": voice, "text": text, "params": params,
+            "duration": round(dur, 3), "phones": [p.to_dict() for p in phones]}
+    return Utterance(a.astype(np.float32), curves, meta)
+
+
+def write_shard(path: Path, utts: list[Utterance]) -> None:
+    a = [np.clip(u.audio * 32767, -32768, 32767).astype(np.int16) for u in utts]
+    c = [u.curves.astype(np.float16) for u in utts]
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, audio=np.concatenate(a), audio_off=np.cumsum([0] + [len(x) for x in a]),
+             curves=np.concatenate(c), curve_off=np.cumsum([0] + [len(x) for x in c]),
+             meta=np.array(json.dumps([u.meta for u in utts])))
+    tmp.rename(path)
+
+
+def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, shard_size: int = 200,
+             seed: int = 0, progress: bool = True) -> dict:
+    """Generate (or complete) the cached training and validation sets in ``out``; returns counts.
+
+    Sentences are split between train and val (disjoint); each utterance is 1..3 sentences.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    stats = {}
+    for split in ("train", "val"):
+        vs = voices(split)
+        if not vs:
+            raise PerfcapError(f"no voices for the {split} split (is espeak-ng installed?)")
+        n = n_train if split == "train" else n_val_per_voice * len(vs)
+        (out / split).mkdir(parents=True, exist_ok=True)
+        rng = random.Random(seed + (0 if split == "train" else 1))
+        texts = {lang: sentences(lang, seed=seed) for lang in ESPEAK_LANGS}
+        # disjoint sentences: val uses the last 10 %
+        for lang, t in texts.items():
+            k = max(1, len(t) // 10)
+            texts[lang] = t[k:] if split == "train" else t[:k]
+        n_shards = (n + shard_size - 1) // shard_size
+        done = 0
+        bar = tqdm(total=n, desc=f"speech data {split}", disable=not progress, unit="utt")
+        for s in range(n_shards):
+            path = out / split / f"shard_{s:04d}.npz"
+            m = min(shard_size, n - s * shard_size)
+            srng = random.Random(rng.random() + s)
+            if path.exists():
+                bar.update(m)
+                done += m
+                continue
+            utts = []
+            while len(utts) < m:
+                if split == "val":
+                    lang, eng, v = vs[(s * shard_size + len(utts)) % len(vs)]
+                else:
+                    lang, eng, v = _draw_voice(vs, srng)
+                text = " ".join(srng.choice(texts[lang]) for _ in range(srng.choice([1, 1, 2, 3])))
+                try:
+                    u = synth_utterance(lang, eng, v, text[:400], srng)
+                except PerfcapError:
+                    continue  # a voice missing a diphone, an engine failure: draw another
+                if u.meta["duration"] > 20 or len(u.meta["phones"]) < 3:
+                    continue
+                utts.append(u)
+                bar.update(1)
+            write_shard(path, utts)
+            done += m
+        bar.close()
+        stats[split] = done
+    return stats
+
+
+def load_split(folder: str | Path, split: str) -> list[dict]:
+    """All utterances of a cached split: dicts with ``audio`` (int16), ``curves`` (float16), ``meta``."""
+    files = sorted(Path(folder, split).glob("shard_*.npz"))
+    if not files:
+        raise PerfcapError(f"no training data in {Path(folder, split)}: run `perfcap speech generate-data`")
+    out = []
+    for f in files:
+        z = np.load(f)
+        meta = json.loads(str(z["meta"]))
+        ao, co = z["audio_off"], z["curve_off"]
+        for i, m in enumerate(meta):
+            out.append({"audio": z["audio"][ao[i]:ao[i + 1]], "curves": z["curves"][co[i]:co[i + 1]], "meta": m})
+    return out
