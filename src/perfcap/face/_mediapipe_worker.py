@@ -30,7 +30,6 @@ def main(argv=None) -> int:
     ap.add_argument("--stop", type=int, default=-1)
     ap.add_argument("--static", action="store_true", help="detect in every frame (no tracking)")
     ap.add_argument("--refine", action="store_true", help="refine_landmarks (attention mesh)")
-    ap.add_argument("--flip", action="store_true", help="run on the mirrored image, map points back")
     a = ap.parse_args(argv)
     import mediapipe as mp
 
@@ -58,8 +57,6 @@ def main(argv=None) -> int:
         if (i - a.start) % a.every != 0:
             continue
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        if a.flip:
-            rgb = np.ascontiguousarray(rgb[:, ::-1])
         res = fm.process(rgb)
         pts = np.full((468, 2), np.nan, np.float32)
         if res.multi_face_landmarks:
@@ -68,13 +65,11 @@ def main(argv=None) -> int:
             # mediapipe normalised coords: 0..1 over the image edges -> pixel centres
             pts[:, 0] = xy[:, 0] * w - 0.5
             pts[:, 1] = xy[:, 1] * h - 0.5
-            if a.flip:
-                pts[:, 0] = (w - 1) - pts[:, 0]
         frames.append(i)
         meshes.append(pts)
         found.append(bool(res.multi_face_landmarks))
     dt = time.time() - t0
-    settings = f"mediapipe {mp.__version__} face_mesh static={a.static} refine={a.refine} flip={a.flip} every={a.every}"
+    settings = f"mediapipe {mp.__version__} face_mesh static={a.static} refine={a.refine} every={a.every}"
     np.savez_compressed(
         a.out, frames=np.array(frames, np.int64), mesh=np.array(meshes, np.float32).reshape(-1, 468, 2),
         found=np.array(found, bool), width=w, height=h, settings=settings,

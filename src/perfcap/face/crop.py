@@ -1,0 +1,122 @@
+"""Face crops: a similarity transform (centre, size, roll angle) from landmarks to a square network input.
+
+A crop is ``(cx, cy, size, angle)``: centre in pixels, side length in source pixels, roll in radians (the
+angle of the line from the subject's right outer eye corner to the left one). The affine matrix ``M``
+``[2, 3]`` maps source pixel coordinates to crop pixel coordinates of an ``out x out`` crop, so the face
+is upright, centred and the same size in every crop. Tracking takes the crop of frame ``t`` from the
+landmarks of frame ``t-1`` (:class:`CropStabilizer` smooths it over time), and needs a detector only on the
+first frame and after a loss (:func:`detect_face`, OpenCV's Haar cascade).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MARGIN = 1.45  # crop side / max(landmark box width, height)
+
+
+@dataclass
+class Crop:
+    cx: float
+    cy: float
+    size: float
+    angle: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.cx, self.cy, self.size, self.angle], float)
+
+
+def crop_from_points(points: np.ndarray, eyes: tuple[int, int] | None = (36, 45), margin: float = MARGIN) -> Crop:
+    """The crop that frames ``points`` ``[K, 2]``: box centre, ``margin`` x the longer box side, eye roll."""
+    p = np.asarray(points, float)
+    lo, hi = p.min(0), p.max(0)
+    c = (lo + hi) / 2
+    ang = 0.0
+    if eyes is not None and p.shape[0] > max(eyes):
+        d = p[eyes[1]] - p[eyes[0]]
+        ang = float(np.arctan2(d[1], d[0]))
+    # size measured in the face's own frame (so a rolled face does not look bigger)
+    r = np.array([[np.cos(ang), np.sin(ang)], [-np.sin(ang), np.cos(ang)]])
+    q = (p - c) @ r.T
+    ext = q.max(0) - q.min(0)
+    cq = (q.max(0) + q.min(0)) / 2
+    c = c + cq @ r
+    return Crop(float(c[0]), float(c[1]), float(max(ext) * margin), ang)
+
+
+def crop_matrix(crop: Crop, out: int) -> np.ndarray:
+    """``[2, 3]`` affine: source pixel -> crop pixel (pixel centres at integers in both)."""
+    s = out / crop.size
+    ca, sa = np.cos(crop.angle) * s, np.sin(crop.angle) * s
+    # rotate by -angle about the centre, scale, move the centre to the crop centre
+    m = np.array([[ca, sa, 0.0], [-sa, ca, 0.0]])
+    c_out = (out - 1) / 2
+    m[:, 2] = np.array([c_out, c_out]) - m[:, :2] @ np.array([crop.cx, crop.cy])
+    return m
+
+
+def warp(img: np.ndarray, m: np.ndarray, out: int) -> np.ndarray:
+    """Resample ``img`` (``[H, W]`` or ``[H, W, C]`` uint8) through ``m`` into ``[out, out(, C)]``."""
+    return cv2.warpAffine(img, m, (out, out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def to_crop(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``[..., 2]`` source pixels -> crop pixels."""
+    return np.asarray(points) @ m[:, :2].T + m[:, 2]
+
+
+def from_crop(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``[..., 2]`` crop pixels -> source pixels (inverse of :func:`to_crop`)."""
+    a = np.linalg.inv(m[:, :2])
+    return (np.asarray(points) - m[:, 2]) @ a.T
+
+
+class CropStabilizer:
+    """Smooth crops over time: exponential smoothing of centre, size and angle, with a dead zone so a
+    still face keeps a still crop. ``reset()`` after a loss."""
+
+    def __init__(self, centre_alpha: float = 0.6, size_alpha: float = 0.2, dead_zone: float = 0.01):
+        self.ca, self.sa, self.dz = centre_alpha, size_alpha, dead_zone
+        self.cur: Crop | None = None
+
+    def reset(self) -> None:
+        self.cur = None
+
+    def update(self, target: Crop) -> Crop:
+        if self.cur is None:
+            self.cur = Crop(target.cx, target.cy, target.size, target.angle)
+            return self.cur
+        c = self.cur
+        d = np.array([target.cx - c.cx, target.cy - c.cy])
+        if np.linalg.norm(d) > self.dz * c.size:
+            c.cx += self.ca * d[0]
+            c.cy += self.ca * d[1]
+        if abs(target.size - c.size) > self.dz * c.size:
+            c.size += self.sa * (target.size - c.size)
+        da = (target.angle - c.angle + np.pi) % (2 * np.pi) - np.pi
+        if abs(da) > self.dz:
+            c.angle += self.sa * da
+        return Crop(c.cx, c.cy, c.size, c.angle)
+
+
+_CASCADE = None
+
+
+def detect_face(rgb: np.ndarray) -> Crop | None:
+    """The largest frontal face in ``rgb`` ``[H, W, 3]`` by OpenCV's Haar cascade, as a crop (no roll);
+    ``None`` when there is none. Used at the first frame and after a loss only."""
+    global _CASCADE
+    if _CASCADE is None:
+        _CASCADE = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    gray = cv2.equalizeHist(gray)
+    h, w = gray.shape
+    faces = _CASCADE.detectMultiScale(gray, scaleFactor=1.1, minNeighbors=5, minSize=(max(24, h // 10),) * 2)
+    if len(faces) == 0:
+        return None
+    x, y, fw, fh = max(faces, key=lambda f: f[2] * f[3])
+    # Haar boxes cover brows to mouth; the landmark box reaches the chin: shift down, enlarge
+    return Crop(float(x + fw / 2 - 0.5), float(y + fh * 0.58 - 0.5), float(fw * 1.35), 0.0)

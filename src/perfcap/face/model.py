@@ -1,0 +1,75 @@
+"""A small residual CNN: grayscale face crop ``[B, 1, S, S]`` (values about -1..1) -> landmarks and a
+face score.
+
+Outputs ``(points [B, K, 2], logit [B])``: ``points`` in crop units (``-1..1`` across the crop, x right,
+y down; crop pixel = ``(p + 1) / 2 * (S - 1)``), ``logit`` > 0 where the crop holds a face (used to
+detect a lost track). Regression from a flattened low-resolution feature map keeps the spatial layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class ModelConfig:
+    n_points: int = 68
+    size: int = 96  # crop side in pixels
+    widths: tuple[int, ...] = (24, 48, 96, 144)  # one stage each, stride 2
+    stem: int = 16
+    blocks: int = 2  # residual blocks per stage
+    hidden: int = 256
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Block(nn.Module):
+    """Basic residual block: two 3x3 convs, BN, ReLU; a strided 1x1 shortcut when the shape changes."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.c1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.b1 = nn.BatchNorm2d(cout)
+        self.c2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.b2 = nn.BatchNorm2d(cout)
+        self.short = None
+        if stride != 1 or cin != cout:
+            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.b1(self.c1(x)))
+        y = self.b2(self.c2(y))
+        return F.relu(y + (x if self.short is None else self.short(x)))
+
+
+class LandmarkNet(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.stem = nn.Sequential(nn.Conv2d(1, cfg.stem, 3, 2, 1, bias=False), nn.BatchNorm2d(cfg.stem), nn.ReLU())
+        layers, cin = [], cfg.stem
+        for w in cfg.widths:
+            layers.append(Block(cin, w, 2))
+            layers += [Block(w, w, 1) for _ in range(cfg.blocks - 1)]
+            cin = w
+        self.body = nn.Sequential(*layers)
+        side = cfg.size // 2 ** (len(cfg.widths) + 1)
+        self.head = nn.Sequential(
+            nn.Flatten(), nn.Linear(cin * side * side, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 2 * cfg.n_points + 1)
+        )
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        y = self.head(self.body(self.stem(x)))
+        k = self.cfg.n_points
+        return y[:, : 2 * k].reshape(-1, k, 2), y[:, 2 * k]
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
