@@ -33,6 +33,9 @@ def atomic_path(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = ()
     out_p = check_output(out, inputs)
     fd, tmp = tempfile.mkstemp(prefix=f".{out_p.stem}.", suffix="".join(out_p.suffixes) or ".tmp", dir=out_p.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
     tmp_p = Path(tmp)
     try:
         yield tmp_p

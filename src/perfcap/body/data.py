@@ -1,0 +1,199 @@
+"""The skeletal-animation database cache and the on-the-fly training stream.
+
+``prepare_database`` reads BVH takes once into a compact ``.npz``: local rotations as float32
+quaternions ``[frames, joints, 4]``, root translations ``[frames, 3]`` (cm), the take of each frame,
+and the skeleton (all takes of one database share it).
+
+``Stream`` then yields training batches drawn on the fly: random frames, sampled actor proportions and
+marker configurations, FK, LBS, corruption, the robust local frame, everything expressed in that frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perfcap.anim import rotations as R
+from perfcap.anim.bvh import read_bvh
+from perfcap.anim.io import atomic_path
+from perfcap.anim.skeleton import Skeleton, fk
+from perfcap.body import corrupt as C
+from perfcap.body.frame import REFERENCE_JOINT, TORSO_MARKERS, fit_frame, reference_positions, to_local
+from perfcap.body.layout import Layout
+from perfcap.body.synth import (ConfigNoise, ProportionNoise, lbs, lbs_layout, sample_marker_config,
+                                sample_proportions)
+from perfcap.errors import PerfcapError
+
+
+@dataclass
+class Database:
+    skeleton: Skeleton
+    quats: np.ndarray  # [frames, joints, 4] float32 local rotations
+    root_pos: np.ndarray  # [frames, 3] float32, position channels of the root-most moving joint
+    root_joint: int  # joint whose position channels vary (the Bandai 'Hips')
+    take: np.ndarray  # [frames] int32 take index
+    take_names: list[str]
+    fps: float
+
+    @property
+    def num_frames(self) -> int:
+        return self.quats.shape[0]
+
+    def take_frames(self, name_or_index: str | int) -> np.ndarray:
+        i = self.take_names.index(name_or_index) if isinstance(name_or_index, str) else name_or_index
+        return np.nonzero(self.take == i)[0]
+
+    def local_pose(self, idx: np.ndarray, scale: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Local rotations ``[n, J, 3, 3]`` and positions ``[n, J, 3]`` of frames ``idx``;
+        ``scale [n, J]`` scales bone offsets (and the root translation)."""
+        rot = R.quat_to_mat(self.quats[idx].astype(np.float64))
+        pos = np.broadcast_to(self.skeleton.offsets, rot.shape[:-1]).copy()
+        pos[:, self.root_joint] = self.root_pos[idx]
+        if scale is not None:
+            pos = pos * scale[..., None]
+        return rot, pos
+
+
+def prepare_database(paths: list[str | os.PathLike], out: str | os.PathLike, log=print) -> Path:
+    """Read BVH takes into one cache file (``.npz``). All takes must share one skeleton."""
+    if not paths:
+        raise PerfcapError("no BVH takes given to prepare")
+    quats, roots, takes, names = [], [], [], []
+    skel, root_joint, fps = None, None, None
+    t0 = time.time()
+    for i, p in enumerate(paths):
+        b = read_bvh(p)
+        if skel is None:
+            skel, fps = b.skeleton, b.fps
+            moving = [j for j, ch in enumerate(b.joint_channels) if any(c.endswith("position") for c in ch)]
+            _, pos = b.local_pose()
+            spread = [np.ptp(pos[:, j], axis=0).max() for j in moving]
+            root_joint = moving[int(np.argmax(spread))] if moving else 0
+        elif b.skeleton.names != skel.names or np.abs(b.skeleton.offsets - skel.offsets)[root_joint + 1:].max() > 0.5:
+            raise PerfcapError(f"{p}: skeleton differs from the first take's ({paths[0]}); prepare one skeleton at a time")
+        q, pos = b.local_quats()
+        quats.append(q.astype(np.float32))
+        roots.append(pos[:, root_joint].astype(np.float32))
+        takes.append(np.full(b.num_frames, i, dtype=np.int32))
+        names.append(Path(p).name.split(".")[0])
+        if log and (i + 1) % 200 == 0:
+            log(f"  {i + 1}/{len(paths)} takes, {sum(len(t) for t in takes)} frames, {time.time() - t0:.1f} s")
+    meta = {"names": skel.names, "parents": skel.parents.tolist(), "root_joint": root_joint, "fps": fps,
+            "take_names": names}
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, quats=np.concatenate(quats), root_pos=np.concatenate(roots), take=np.concatenate(takes),
+                     offsets=skel.offsets, meta=np.array(json.dumps(meta)))
+    return out
+
+
+def load_database(path: str | os.PathLike) -> Database:
+    p = Path(path)
+    try:
+        z = np.load(p)
+        meta = json.loads(str(z["meta"]))
+        skel = Skeleton(meta["names"], np.array(meta["parents"]), z["offsets"])
+        return Database(skel, z["quats"], z["root_pos"], int(meta["root_joint"]), z["take"], meta["take_names"],
+                        float(meta["fps"]))
+    except FileNotFoundError:
+        raise PerfcapError(f"{p}: no such database cache (make it with 'perfcap body prepare')") from None
+    except (KeyError, ValueError, OSError) as e:
+        raise PerfcapError(f"{p}: not a perfcap database cache ({e})") from None
+
+
+def split_takes(db: Database, val_fraction: float = 0.05, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Whole takes held out for validation: returns (train frame indices, validation frame indices)."""
+    rng = np.random.default_rng(seed)
+    n = len(db.take_names)
+    val = np.zeros(n, dtype=bool)
+    val[rng.permutation(n)[: max(1, int(round(n * val_fraction)))]] = True
+    is_val = val[db.take]
+    return np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
+
+
+# ---------------------------------------------------------------- the stream
+
+@dataclass
+class NoiseConfig:
+    paper: C.PaperNoise = field(default_factory=C.PaperNoise)
+    jitter_cm: float = 0.3
+    swap_p: float = 0.05
+    config: ConfigNoise = field(default_factory=ConfigNoise)
+    proportions: ProportionNoise = field(default_factory=ProportionNoise)
+
+
+class Stream:
+    """Batches of ``(markers, visible, config, joint_rot, joint_pos)`` in the local frame, made on the fly.
+
+    - ``markers``: ``[B, M, 3]`` corrupted markers in the local frame (cm), zero where occluded;
+    - ``visible``: ``[B, M]`` float, 0 where occluded;
+    - ``config``: ``[B, M, K, 3]`` pre-weighted marker offsets ``w_mk * o_mk`` (cm);
+    - ``joint_rot``: ``[B, J, 3, 3]`` and ``joint_pos``: ``[B, J, 3]`` global joint transforms in the local frame;
+    - ``clean``: ``[B, M, 3]`` clean markers in the local frame.
+    """
+
+    def __init__(self, db: Database, layout: Layout, frames: np.ndarray | None = None, batch: int = 256,
+                 seed: int = 0, noise: NoiseConfig = NoiseConfig()):
+        self.db, self.batch, self.noise = db, batch, noise
+        self.layout = layout.for_skeleton(db.skeleton.names)
+        self.frames = np.arange(db.num_frames) if frames is None else np.asarray(frames)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.torso = self.layout.indices(list(TORSO_MARKERS))
+        self.ref_joint = db.skeleton.index(REFERENCE_JOINT)
+        self.parents = db.skeleton.parents
+        self.quats = torch.from_numpy(db.quats)
+        self.root_pos = torch.from_numpy(db.root_pos)
+        self.offsets = torch.as_tensor(db.skeleton.offsets, dtype=torch.float32)
+        self.weights = torch.as_tensor(self.layout.weights, dtype=torch.float32)
+        self.reference = torch.as_tensor(self.torso_reference(), dtype=torch.float32)
+
+    def torso_reference(self, n: int = 4096) -> np.ndarray:
+        """Mean torso-marker positions in the reference joint's frame over database frames ``[T, 3]``."""
+        idx = np.random.default_rng(1).choice(self.frames, size=min(n, len(self.frames)), replace=False)
+        rot, pos = self.db.local_pose(idx)
+        g_rot, g_pos = fk(rot, pos, self.parents)
+        x = lbs_layout(g_rot, g_pos, self.layout)[:, self.torso]
+        return reference_positions(g_rot[:, self.ref_joint], g_pos[:, self.ref_joint], x)
+
+    def pose(self, idx: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Global joint transforms ``[B, J, 3, 3]``, ``[B, J, 3]`` of database frames with scaled bones."""
+        rot = R.quat_to_mat_torch(self.quats[idx])
+        pos = self.offsets.expand(len(idx), -1, -1).clone()
+        pos[:, self.db.root_joint] = self.root_pos[idx]
+        return fk(rot, pos * scale[..., None], self.parents)
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        b, g, nz = self.batch, self.gen, self.noise
+        idx = torch.from_numpy(self.frames[self.rng.integers(0, len(self.frames), size=b)])
+        scale = sample_proportions(self.db.skeleton, b, g, nz.proportions)
+        g_rot, g_pos = self.pose(idx, scale)
+        z = sample_marker_config(self.layout, b, g, nz.config)
+        clean = lbs(g_rot, g_pos, self.layout.joints, self.weights, z)
+        x = C.jitter(clean, g, nz.jitter_cm) if nz.jitter_cm > 0 else clean
+        x = C.swap_labels(x, g, nz.swap_p) if nz.swap_p > 0 else x
+        x, occluded = C.paper_noise(x, g, nz.paper)
+        visible = ~occluded
+        # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
+        ref = self.reference * scale[:, self.ref_joint, None, None]
+        f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref.mean(0))
+        x_local = to_local(f_rot, f_t, x) * visible[..., None]
+        return {
+            "markers": x_local,
+            "visible": visible.float(),
+            "config": self.weights[None, :, :, None] * z,
+            "joint_rot": f_rot.transpose(-1, -2)[:, None] @ g_rot,
+            "joint_pos": to_local(f_rot, f_t, g_pos),
+            "clean": to_local(f_rot, f_t, clean),
+        }
+
+    def __iter__(self):
+        while True:
+            yield self.sample()

@@ -1,0 +1,278 @@
+"""Training the solver: one loop, a config you can read whole, checkpoints that survive a kill.
+
+Run ``perfcap body train --config FILE`` (single process) or
+``torchrun --nproc_per_node N -m perfcap.body.train --config FILE`` (data-parallel, gloo on CPU, nccl on GPU).
+
+Repeatability: the data stream is reseeded at the start of every checkpoint segment from
+``(seed, rank, segment)``, so a run resumed from a checkpoint continues exactly as if never stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from perfcap.anim.io import atomic_path
+from perfcap.body.data import Database, NoiseConfig, Stream, load_database, split_takes
+from perfcap.body.layout import read_layout
+from perfcap.body.model import ModelConfig, Solver
+from perfcap.config import REPO_ROOT
+from perfcap.errors import PerfcapError
+
+
+@dataclass
+class TrainConfig:
+    database: str = "cache/bandai.npz"  # from 'perfcap body prepare'
+    layout: str = ""  # empty: the default layout
+    out_dir: str = "runs/body"
+    steps: int = 20000
+    batch: int = 256
+    lr: float = 1e-3
+    lr_min: float = 2e-5
+    warmup: int = 500
+    weight_decay: float = 1e-5  # L2 regularization of the weights (Adam's weight_decay adds it to the grad)
+    amsgrad: bool = True
+    width: int = 2048
+    blocks: int = 2
+    rot_weight_cm: float = 10.0  # cm of position error that one unit of rotation-matrix error costs
+    joint_weights: dict = field(default_factory=dict)  # joint name -> loss weight (default 1)
+    bf16: bool = True
+    seed: int = 0
+    val_fraction: float = 0.05
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    val_batches: int = 8
+    norm_batches: int = 64
+    threads: int = 0  # torch threads per process, 0: leave as is
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> "TrainConfig":
+        p = Path(path)
+        try:
+            doc = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise PerfcapError(f"{p}: no such config file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise PerfcapError(f"{p}: not valid TOML ({e})") from None
+        known = {f.name for f in fields(TrainConfig)}
+        unknown = sorted(set(doc) - known)
+        if unknown:
+            raise PerfcapError(f"{p}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        return TrainConfig(**doc)
+
+
+def _resolve(path: str) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() or p.exists() else REPO_ROOT / p
+
+
+def make_stream(cfg: TrainConfig, db: Database, frames: np.ndarray, seed: int) -> Stream:
+    layout = read_layout(_resolve(cfg.layout) if cfg.layout else None)
+    return Stream(db, layout, frames=frames, batch=cfg.batch, seed=seed, noise=NoiseConfig())
+
+
+def solved_joints(db: Database) -> list[int]:
+    """Joints the network predicts: all but a static top root (an identity joint above the hips)."""
+    return [j for j in range(db.skeleton.num_joints) if j != 0 or db.root_joint == 0]
+
+
+def batch_tensors(batch: dict, joints: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    x = Solver.pack_input(batch["markers"], batch["visible"], batch["config"])
+    y = Solver.pack_output(batch["joint_rot"][:, joints], batch["joint_pos"][:, joints])
+    return x, y
+
+
+def loss_fn(pred_rot, pred_pos, rot, pos, joint_w: torch.Tensor, rot_weight_cm: float) -> torch.Tensor:
+    """Per-joint weighted L1 on denormalized transforms (cm, and rotation entries scaled to cm)."""
+    e = (pred_pos - pos).abs().sum(-1) + rot_weight_cm * (pred_rot - rot).abs().sum((-1, -2))
+    return (e * joint_w).mean()
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+@torch.no_grad()
+def evaluate_stream(model: Solver, stream: Stream, joints: list[int], batches: int) -> dict:
+    """Mean joint position error (mm) and rotation error (deg) on stream batches."""
+    pos_err, rot_err = [], []
+    for _ in range(batches):
+        b = stream.sample()
+        rot, pos = model.solve(b["markers"], b["visible"], b["config"])
+        pos_err.append((pos - b["joint_pos"][:, joints]).norm(dim=-1).flatten() * 10.0)
+        u, _, vt = torch.linalg.svd(rot)
+        r = u @ vt
+        tr = (r * b["joint_rot"][:, joints]).sum((-1, -2))
+        rot_err.append(torch.rad2deg(torch.arccos(((tr - 1) / 2).clamp(-1, 1))).flatten())
+    p, r = torch.cat(pos_err), torch.cat(rot_err)
+    return {"val_pos_mm": float(p.mean()), "val_rot_deg": float(r.mean()),
+            "val_pos_p99_mm": float(p.quantile(0.99)), "val_rot_p99_deg": float(r.quantile(0.99))}
+
+
+def marker_distance_ranges(stream: Stream, batches: int) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max pairwise distance ``[M, M]`` (cm) between clean markers seen in training."""
+    lo, hi = None, None
+    for _ in range(batches):
+        c = stream.sample()["clean"]
+        d = torch.cdist(c, c)
+        lo = d.amin(0) if lo is None else torch.minimum(lo, d.amin(0))
+        hi = d.amax(0) if hi is None else torch.maximum(hi, d.amax(0))
+    return lo.numpy(), hi.numpy()
+
+
+def save_checkpoint(path: Path, model: Solver, opt, step: int, cfg: TrainConfig, extra: dict) -> None:
+    with atomic_path(path) as tmp:
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "cfg": asdict(cfg),
+                    "model_cfg": model.config_dict(), **extra}, tmp)
+
+
+def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
+    """A shipped model: weights (float16 by default) and everything ``solve`` needs, in one file."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = {k: (v.half() if half and v.is_floating_point() and not k.startswith(("x_", "y_")) else v)
+             for k, v in ck["model"].items()}
+    keep = ("model_cfg", "cfg", "step", "layout_json", "skeleton", "reference", "solved_joints",
+            "dist_lo", "dist_hi", "metrics")
+    with atomic_path(out) as tmp:
+        torch.save({"model": state, **{k: ck[k] for k in keep if k in ck}}, tmp)
+    return Path(out)
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train (or resume) according to ``cfg``; returns the last metrics. Works under torchrun."""
+    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
+    if ddp:
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        rank, world = dist.get_rank(), dist.get_world_size()
+    else:
+        rank, world = 0, 1
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out_dir = _resolve(cfg.out_dir) if not Path(cfg.out_dir).is_absolute() else Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ck_path = out_dir / "checkpoint.pt"
+
+    db = load_database(_resolve(cfg.database))
+    train_frames, val_frames = split_takes(db, cfg.val_fraction, seed=cfg.seed)
+    stream = make_stream(cfg, db, train_frames, seed=cfg.seed)
+    joints = solved_joints(db)
+    layout = stream.layout
+    mcfg = ModelConfig(num_markers=layout.num_markers, num_influences=layout.joints.shape[1],
+                       num_joints=len(joints), width=cfg.width, blocks=cfg.blocks)
+    torch.manual_seed(cfg.seed)
+    model = Solver(mcfg)
+    # Normalization from the stream (same on every rank: same seed).
+    xs, ys = zip(*(batch_tensors(stream.sample(), joints) for _ in range(cfg.norm_batches)))
+    model.set_normalization(torch.cat(xs), torch.cat(ys))
+    dist_lo, dist_hi = marker_distance_ranges(stream, cfg.norm_batches)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, amsgrad=cfg.amsgrad)
+    step = 0
+    if ck_path.exists():
+        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step = int(ck["step"])
+        if rank == 0:
+            print(f"resumed from {ck_path} at step {step}", file=sys.stderr)
+    net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
+    joint_w = torch.tensor([float(cfg.joint_weights.get(db.skeleton.names[j], 1.0)) for j in joints])
+    val_stream = make_stream(cfg, db, val_frames, seed=10_000 + cfg.seed)
+    extra = {"layout_json": layout.to_json(), "reference": stream.reference.numpy(), "solved_joints": joints,
+             "skeleton": {"names": db.skeleton.names, "parents": db.skeleton.parents.tolist(),
+                          "offsets": db.skeleton.offsets.tolist(), "root_joint": db.root_joint},
+             "dist_lo": dist_lo, "dist_hi": dist_hi}
+
+    log_path = out_dir / "metrics.csv"
+    log_f = open(log_path, "a", newline="") if rank == 0 else None
+    writer = csv.writer(log_f) if log_f else None
+    if writer and log_path.stat().st_size == 0:
+        writer.writerow(["step", "loss", "lr", "samples_per_s", "val_pos_mm", "val_rot_deg", "wall_s"])
+    bar = None
+    if progress and rank == 0:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
+    metrics: dict = {}
+    t_start = time.time()
+    t_log, n_log, loss_acc = time.time(), 0, 0.0
+    while step < cfg.steps:
+        if step % cfg.checkpoint_every == 0:
+            seg_seed = cfg.seed * 1_000_003 + rank * 7919 + step // cfg.checkpoint_every
+            stream.gen.manual_seed(seg_seed)
+            stream.rng = np.random.default_rng(seg_seed)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, step)
+        b = stream.sample()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            y_n = net(Solver.pack_input(b["markers"], b["visible"], b["config"]))
+        pr, pp = model.denormalize(y_n)
+        loss = loss_fn(pr, pp, b["joint_rot"][:, joints], b["joint_pos"][:, joints], joint_w, cfg.rot_weight_cm)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        loss_acc += loss.item()
+        n_log += 1
+        if bar:
+            bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = n_log * cfg.batch * world / max(time.time() - t_log, 1e-9)
+            metrics = {"step": step, "loss": loss_acc / n_log, "lr": lr_at(cfg, step - 1), "samples_per_s": rate}
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                model.eval()
+                val_stream.gen.manual_seed(12345)
+                val_stream.rng = np.random.default_rng(12345)
+                metrics.update(evaluate_stream(model, val_stream, joints, cfg.val_batches))
+                model.train()
+            if bar:
+                bar.set_postfix(loss=f"{metrics['loss']:.3f}", rate=f"{rate:.0f}/s",
+                                **({"val_mm": f"{metrics['val_pos_mm']:.1f}"} if "val_pos_mm" in metrics else {}))
+            if writer:
+                writer.writerow([step, f"{metrics['loss']:.5f}", f"{metrics['lr']:.3g}", f"{rate:.0f}",
+                                 f"{metrics.get('val_pos_mm', '')}", f"{metrics.get('val_rot_deg', '')}",
+                                 f"{time.time() - t_start:.1f}"])
+                log_f.flush()
+            t_log, n_log, loss_acc = time.time(), 0, 0.0
+        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
+            save_checkpoint(ck_path, model, opt, step, cfg, {**extra, "metrics": metrics})
+    if bar:
+        bar.close()
+    if log_f:
+        log_f.close()
+    if ddp:
+        dist.barrier()
+        dist.destroy_process_group()
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="perfcap body train")
+    ap.add_argument("--config", required=True, help="TOML file with TrainConfig keys")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        m = train(TrainConfig.load(args.config), progress=not args.no_progress)
+    except PerfcapError as e:
+        print(f"perfcap: error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(m))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
