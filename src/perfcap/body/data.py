@@ -183,7 +183,7 @@ class Stream:
         visible = ~occluded
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
         ref = self.reference * scale[:, self.ref_joint, None, None]
-        f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref.mean(0))
+        f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
         x_local = to_local(f_rot, f_t, x) * visible[..., None]
         return {
             "markers": x_local,

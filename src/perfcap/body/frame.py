@@ -25,33 +25,39 @@ def reference_positions(global_rot: np.ndarray, global_pos: np.ndarray, markers:
     return local.mean(0)
 
 
+def drop_violators(markers: torch.Tensor, visible: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
+                   ) -> torch.Tensor:
+    """Drop the worst pairwise-distance violator until every visible pair lies in ``[lo, hi]``.
+
+    ``markers``: ``[B, N, 3]``; ``visible``: ``[B, N]`` bool; ``lo``, ``hi``: ``[N, N]`` or ``[B, N, N]``
+    distance bounds (cm). The marker with the most out-of-range pairs goes first (ties: the largest
+    total excess). Returns inliers ``[B, N]`` bool. Used for the torso fit and for whole-body outlier
+    removal before solving (Holden 2018).
+    """
+    d = torch.cdist(markers, markers)  # [B, N, N]
+    excess = (lo - d).clamp_min(0) + (d - hi).clamp_min(0)
+    bad = excess > 0
+    inl = visible.clone()
+    for _ in range(markers.shape[-2] - 2):
+        pair_ok = inl[:, :, None] & inl[:, None, :]
+        n_viol = (bad & pair_ok).sum(-1)  # [B, N]
+        rows = n_viol.max(-1).values > 0
+        if not bool(rows.any()):
+            break
+        score = n_viol.float() * 1e4 + (excess * pair_ok).sum(-1)
+        score = torch.where(n_viol > 0, score, torch.full_like(score, -1.0))
+        r = torch.nonzero(rows)[:, 0]
+        inl[r, score[r].argmax(-1)] = False
+    return inl
+
+
 def rigid_inliers(markers: torch.Tensor, visible: torch.Tensor, reference: torch.Tensor,
                   tol_cm: float = 5.0, tol_rel: float = 0.1) -> torch.Tensor:
-    """Drop the worst rigidity violator until all visible pairs agree with the reference distances.
-
-    ``markers``: ``[B, T, 3]``; ``visible``: ``[B, T]`` bool; ``reference``: ``[T, 3]``. A pair violates
-    when its distance differs from the reference by more than ``tol_cm + tol_rel * reference``.
-    Returns inliers ``[B, T]`` bool.
-    """
-    ref_d = torch.cdist(reference[None], reference[None])[0]  # [T, T]
-    obs_d = torch.cdist(markers, markers)  # [B, T, T]
-    dev = (obs_d - ref_d).abs()
-    bad = dev > tol_cm + tol_rel * ref_d
-    inl = visible.clone()
-    t = markers.shape[-2]
-    for _ in range(t - 2):
-        pair_ok = inl[:, :, None] & inl[:, None, :]
-        viol = bad & pair_ok
-        n_viol = viol.sum(-1)  # [B, T]
-        if not bool((n_viol > 0).any()):
-            break
-        # Worst violator: most broken pairs, ties broken by the total deviation.
-        score = n_viol.float() * 1e4 + (dev * pair_ok).sum(-1)
-        score = torch.where(n_viol > 0, score, torch.full_like(score, -1.0))
-        worst = score.argmax(-1)
-        drop = (n_viol.max(-1).values > 0)
-        inl[torch.nonzero(drop)[:, 0], worst[drop]] = False
-    return inl
+    """Torso outliers by rigidity: a pair violates when its distance differs from the reference's
+    (``reference [T, 3]``, or ``[B, T, 3]``) by more than ``tol_cm + tol_rel * reference distance``."""
+    ref_d = torch.cdist(reference, reference)
+    tol = tol_cm + tol_rel * ref_d
+    return drop_violators(markers, visible, ref_d - tol, ref_d + tol)
 
 
 def kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,7 +82,7 @@ def kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) ->
 
 def fit_frame(markers: torch.Tensor, visible: torch.Tensor, reference: torch.Tensor, robust: bool = True,
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local frame from torso markers ``[B, T, 3]`` (cm), ``visible [B, T]``, ``reference [T, 3]``.
+    """Local frame from torso markers ``[B, T, 3]`` (cm), ``visible [B, T]``, ``reference [T, 3]`` or ``[B, T, 3]``.
 
     Returns ``R [B, 3, 3]``, ``t [B, 3]`` (frame to world) and ``ok [B]`` (at least 3 inliers; where not,
     ``R`` is the identity and ``t`` the mean of the visible markers, and callers should fall back to a
