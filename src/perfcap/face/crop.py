@@ -5,7 +5,8 @@ angle of the line from the subject's right outer eye corner to the left one). Th
 ``[2, 3]`` maps source pixel coordinates to crop pixel coordinates of an ``out x out`` crop, so the face
 is upright, centred and the same size in every crop. Tracking takes the crop of frame ``t`` from the
 landmarks of frame ``t-1`` (:class:`CropStabilizer` smooths it over time), and needs a detector only on the
-first frame and after a loss (:func:`detect_face`, OpenCV's Haar cascade).
+first frame and after a loss (:func:`search_windows`, scored by the tracking network itself: OpenCV 5's
+wheel no longer ships the Haar cascade classifier).
 """
 
 from __future__ import annotations
@@ -102,21 +103,15 @@ class CropStabilizer:
         return Crop(c.cx, c.cy, c.size, c.angle)
 
 
-_CASCADE = None
-
-
-def detect_face(rgb: np.ndarray) -> Crop | None:
-    """The largest frontal face in ``rgb`` ``[H, W, 3]`` by OpenCV's Haar cascade, as a crop (no roll);
-    ``None`` when there is none. Used at the first frame and after a loss only."""
-    global _CASCADE
-    if _CASCADE is None:
-        _CASCADE = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
-    gray = cv2.equalizeHist(gray)
-    h, w = gray.shape
-    faces = _CASCADE.detectMultiScale(gray, scaleFactor=1.1, minNeighbors=5, minSize=(max(24, h // 10),) * 2)
-    if len(faces) == 0:
-        return None
-    x, y, fw, fh = max(faces, key=lambda f: f[2] * f[3])
-    # Haar boxes cover brows to mouth; the landmark box reaches the chin: shift down, enlarge
-    return Crop(float(x + fw / 2 - 0.5), float(y + fh * 0.58 - 0.5), float(fw * 1.35), 0.0)
+def search_windows(width: int, height: int, sizes: tuple[float, ...] = (0.45, 0.6, 0.8, 1.05),
+                   stride: float = 0.2) -> list[Crop]:
+    """Candidate square crops over a ``width x height`` frame for face search: sides ``sizes`` x the
+    frame height, centres every ``stride`` x side. The tracker scores them with its own network."""
+    out = []
+    for f in sizes:
+        s = f * height
+        st = stride * s
+        for cy in np.arange(s * 0.35, height - s * 0.35 + 1e-6, st):
+            for cx in np.arange(s * 0.35, width - s * 0.35 + 1e-6, st):
+                out.append(Crop(float(cx), float(cy), float(s), 0.0))
+    return out
