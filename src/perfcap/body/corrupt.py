@@ -119,3 +119,31 @@ def gap_mask(frames: int, markers: int, stats: GapStatistics, rng: np.random.Gen
             start = rng.integers(0, frames)
             mask[start:start + int(length), m] = True
     return mask
+
+
+NOISE_KINDS = ("none", "paper", "jitter", "gaps", "swaps", "all")
+
+
+def corrupt_sequence(clean: torch.Tensor, kind: str, seed: int = 0, gap_stats: GapStatistics | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Corrupt a take's clean markers ``[F, M, 3]`` (cm) with one named noise model.
+
+    ``kind``: ``none``; ``paper`` (Holden's per-frame occlusion and shifts); ``jitter`` (0.5 cm Gaussian);
+    ``gaps`` (real-statistics occlusion gaps); ``swaps`` (label swaps, 5 % of frames); ``all`` (jitter,
+    swaps, paper and gaps together). Returns (corrupted ``[F, M, 3]``, occluded ``[F, M]`` bool).
+    """
+    if kind not in NOISE_KINDS:
+        raise PerfcapError(f"unknown noise {kind!r}; choose one of {', '.join(NOISE_KINDS)}")
+    gen = torch.Generator().manual_seed(seed)
+    x = clean.clone()
+    occluded = torch.zeros(clean.shape[:2], dtype=torch.bool)
+    if kind in ("jitter", "all"):
+        x = jitter(x, gen, 0.5)
+    if kind in ("swaps", "all"):
+        x = swap_labels(x, gen, 0.05)
+    if kind in ("paper", "all"):
+        x, occluded = paper_noise(x, gen)
+    if kind in ("gaps", "all"):
+        stats = gap_stats or load_gap_statistics()
+        occluded |= torch.from_numpy(gap_mask(clean.shape[0], clean.shape[1], stats, np.random.default_rng(seed)))
+    return x, occluded

@@ -170,7 +170,8 @@ class Stream:
         pos[:, self.db.root_joint] = self.root_pos[idx]
         return fk(rot, pos * scale[..., None], self.parents)
 
-    def sample(self) -> dict[str, torch.Tensor]:
+    def sample_world(self) -> dict[str, torch.Tensor]:
+        """One batch in world space: poses, configs, clean and corrupted markers, and the torso fit."""
         b, g, nz = self.batch, self.gen, self.noise
         idx = torch.from_numpy(self.frames[self.rng.integers(0, len(self.frames), size=b)])
         scale = sample_proportions(self.db.skeleton, b, g, nz.proportions)
@@ -184,14 +185,20 @@ class Stream:
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
         ref = self.reference * scale[:, self.ref_joint, None, None]
         f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
-        x_local = to_local(f_rot, f_t, x) * visible[..., None]
+        return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": z,
+                "clean": clean, "markers": x, "visible": visible, "reference": ref,
+                "frame_rot": f_rot, "frame_t": f_t}
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        w = self.sample_world()
+        f_rot, f_t, visible = w["frame_rot"], w["frame_t"], w["visible"]
         return {
-            "markers": x_local,
+            "markers": to_local(f_rot, f_t, w["markers"]) * visible[..., None],
             "visible": visible.float(),
-            "config": self.weights[None, :, :, None] * z,
-            "joint_rot": f_rot.transpose(-1, -2)[:, None] @ g_rot,
-            "joint_pos": to_local(f_rot, f_t, g_pos),
-            "clean": to_local(f_rot, f_t, clean),
+            "config": self.weights[None, :, :, None] * w["config"],
+            "joint_rot": f_rot.transpose(-1, -2)[:, None] @ w["joint_rot"],
+            "joint_pos": to_local(f_rot, f_t, w["joint_pos"]),
+            "clean": to_local(f_rot, f_t, w["clean"]),
         }
 
     def __iter__(self):
