@@ -8,8 +8,10 @@ views share one scale (equal aspect, cm) and fixed limits taken from the whole t
 - *side*: seen from -X (the actor's right side), horizontal = world Z, so an actor facing +Z faces right.
 
 Y is up in both. Left limbs are drawn blue, right limbs orange, the spine and head dark grey. Clean
-markers are green dots, corrupted (visible) markers red crosses joined to their clean position by a thin
-line, occluded markers hollow grey circles at their clean position. Output is ``.mp4`` (H.264 through
+markers are green rings, corrupted (visible) markers red dots joined to their clean position by a thin
+red line (an unshifted marker is a red dot inside its green ring), occluded markers hollow grey squares
+at their clean position (their corrupted value is not drawn). The view box is fixed for the take, from
+the joints and the clean markers plus 15 cm; a corrupted marker shifted beyond it is clipped. Output is ``.mp4`` (H.264 through
 the ``ffmpeg`` program, frames piped raw) or ``.gif`` (Pillow), written atomically and never over an
 input. Rendering uses matplotlib's Agg canvas with blitting: the axes are drawn once and only the moving
 artists are redrawn per frame.
@@ -129,13 +131,13 @@ def _extent(data: PreviewData, joints: np.ndarray) -> tuple[np.ndarray, np.ndarr
     pts = [data.joints[:, joints].reshape(-1, 3)]
     if data.clean is not None:
         pts.append(data.clean.reshape(-1, 3))
-    if data.corrupted is not None:
+    elif data.corrupted is not None:  # corrupted markers set the box only without clean ones (shifts are big)
         vis = np.ones(data.corrupted.shape[:2], bool) if data.occluded is None else ~data.occluded
         pts.append(data.corrupted[vis])
     p = np.concatenate(pts, axis=0)
     p = p[np.all(np.isfinite(p), axis=1)]
     lo, hi = p.min(axis=0), p.max(axis=0)
-    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 30.0) + 10.0  # at least 60 cm wide, 10 cm margin
+    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 30.0) + 15.0  # at least 60 cm wide, 15 cm margin
     return centre - half, centre + half
 
 
@@ -201,13 +203,13 @@ class _Renderer:
                 a["shift"] = ax.add_collection(LineCollection([], colors=COLOR_CORRUPT, linewidths=0.6,
                                                               alpha=0.7, animated=True))
             if data.clean is not None:
-                a["clean"] = ax.add_line(Line2D([], [], ls="none", marker="o", ms=3.0, color=COLOR_CLEAN,
-                                                animated=True))
+                a["clean"] = ax.add_line(Line2D([], [], ls="none", marker="o", ms=5.0, mfc="none", mew=1.0,
+                                                color=COLOR_CLEAN, animated=True))
             if data.corrupted is not None:
-                a["corrupt"] = ax.add_line(Line2D([], [], ls="none", marker="x", ms=3.5, mew=1.0,
+                a["corrupt"] = ax.add_line(Line2D([], [], ls="none", marker="o", ms=2.2, mew=0,
                                                   color=COLOR_CORRUPT, animated=True))
             if data.occluded is not None:
-                a["occluded"] = ax.add_line(Line2D([], [], ls="none", marker="o", ms=5.0, mfc="none", mew=0.8,
+                a["occluded"] = ax.add_line(Line2D([], [], ls="none", marker="s", ms=6.0, mfc="none", mew=1.0,
                                                    color=COLOR_OCCLUDED, animated=True))
             if show_names and data.names is not None and v == 0:  # front view only: side labels overlap
                 a["names"] = [ax.text(0, 0, n, fontsize=5, color="#222222", animated=True, clip_on=True)
@@ -216,12 +218,13 @@ class _Renderer:
         handles = [Line2D([], [], color=COLOR_LEFT, lw=2, label="left"),
                    Line2D([], [], color=COLOR_RIGHT, lw=2, label="right")]
         if data.clean is not None:
-            handles.append(Line2D([], [], ls="none", marker="o", ms=3, color=COLOR_CLEAN, label="clean"))
+            handles.append(Line2D([], [], ls="none", marker="o", ms=5, mfc="none", color=COLOR_CLEAN,
+                                  label="clean"))
         if data.corrupted is not None:
-            handles.append(Line2D([], [], ls="none", marker="x", ms=4, color=COLOR_CORRUPT, label="corrupted"))
+            handles.append(Line2D([], [], ls="none", marker="o", ms=2.5, color=COLOR_CORRUPT, label="corrupted"))
         if data.occluded is not None:
-            handles.append(Line2D([], [], ls="none", marker="o", ms=5, mfc="none", color=COLOR_OCCLUDED,
-                                  label="occluded"))
+            handles.append(Line2D([], [], ls="none", marker="s", ms=5, mfc="none", color=COLOR_OCCLUDED,
+                                  label="occluded (at clean position)"))
         fig.legend(handles=handles, fontsize=6, loc="upper center", bbox_to_anchor=(0.5, 1 - 14 / h_px),
                    ncol=len(handles), frameon=False, handlelength=1.5, columnspacing=1.2)
         if title:
