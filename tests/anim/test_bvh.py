@@ -257,3 +257,42 @@ def test_truncated_gzip_and_missing_file(tmp_path, take_gz):
         read_bvh(tmp_path / "nope.bvh")
     with pytest.raises(PerfcapError, match="folder"):
         read_bvh(tmp_path)
+
+
+def test_rotation_before_position_channels_and_zyx_root(tmp_path):
+    text = """HIERARCHY
+ROOT hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Zrotation Yrotation Xrotation Xposition Yposition Zposition
+  JOINT knee
+  {
+    OFFSET 0 -40 0
+    CHANNELS 3 Xrotation Zrotation Yrotation
+    End Site
+    {
+      OFFSET 0 -40 0
+    }
+  }
+}
+MOTION
+Frames: 1
+Frame Time: 0.0083333
+30 -20 10 5 90 -7 45 0 0
+"""
+    p = tmp_path / "rot_first.bvh"
+    p.write_text(text)
+    bvh = read_bvh(p)
+    rot, pos = bvh.local_pose()
+    d = np.deg2rad
+    r_root = R.euler_to_mat(d(np.array([30.0, -20, 10])), "ZYX")
+    np.testing.assert_allclose(rot[0, 0], r_root, atol=1e-12)
+    np.testing.assert_allclose(pos[0, 0], [5, 90, -7])
+    g_rot, g_pos = fk(rot, pos, bvh.skeleton.parents)
+    np.testing.assert_allclose(g_pos[0, 1], [5, 90, -7] + r_root @ [0, -40, 0], atol=1e-12)
+    foot = g_pos[0, 1] + g_rot[0, 1] @ bvh.skeleton.end_sites[1]
+    np.testing.assert_allclose(foot, g_pos[0, 1] + r_root @ R.euler_to_mat(d(np.array([45.0, 0, 0])), "XZY")
+                               @ [0, -40, 0], atol=1e-12)
+    back = read_bvh(write_bvh(tmp_path / "again.bvh", bvh))
+    assert back.joint_channels == bvh.joint_channels
+    np.testing.assert_allclose(back.motion, bvh.motion, atol=1e-4)
