@@ -125,3 +125,28 @@ def test_bad_arguments(arrays, tmp_path):
     with pytest.raises(PerfcapError, match="out of range"):
         save_preview_frame(skel, g, None, None, None, None, FRAMES, tmp_path / "p.png")
     assert not list(tmp_path.iterdir())
+
+
+def test_real_markers_from_the_default_layout(take, tmp_path):
+    """LBS markers of the shipped layout with the paper's noise, the way ``perfcap body preview`` draws them."""
+    import torch
+
+    from perfcap.body.corrupt import paper_noise
+    from perfcap.body.layout import read_layout
+    from perfcap.body.synth import lbs_layout
+
+    bvh = read_bvh(take)
+    layout = read_layout().for_skeleton(bvh.skeleton.names)
+    rot, pos = bvh.local_pose()
+    g_rot, g_pos = fk(rot[:FRAMES], pos[:FRAMES], bvh.skeleton.parents)
+    clean = lbs_layout(g_rot, g_pos, layout)
+    corrupted, occluded = paper_noise(torch.from_numpy(clean), torch.Generator().manual_seed(0))
+    out = render_preview(bvh.skeleton, g_pos, clean, corrupted.numpy(), occluded.numpy(), layout.names,
+                         tmp_path / "m.gif", bvh.fps, show_names=True, inputs=[take], height_px=360)
+    with Image.open(out) as im:
+        assert im.n_frames == FRAMES and im.size[1] == 360
+    png = save_preview_frame(bvh.skeleton, g_pos, clean, corrupted.numpy(), occluded.numpy(), layout.names, 10,
+                             tmp_path / "m.png")
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    green = np.abs(img - [0x2C, 0xA0, 0x2C]).sum(-1) < 60
+    assert green.sum() > 41 * 4  # the clean marker rings are drawn
