@@ -24,7 +24,7 @@ from perfcap.anim.bvh import read_bvh
 from perfcap.anim.io import atomic_path
 from perfcap.anim.skeleton import Skeleton, fk
 from perfcap.body import corrupt as C
-from perfcap.body.frame import REFERENCE_JOINT, TORSO_MARKERS, fit_frame, reference_positions, to_local
+from perfcap.body.frame import REFERENCE_JOINT, TORSO_MARKERS, TorsoReference, build_reference, fit_frame, to_local
 from perfcap.body.layout import Layout
 from perfcap.body.synth import (ConfigNoise, ProportionNoise, lbs, lbs_layout, sample_marker_config,
                                 sample_proportions)
@@ -153,15 +153,15 @@ class Stream:
         self.root_pos = torch.from_numpy(db.root_pos)
         self.offsets = torch.as_tensor(db.skeleton.offsets, dtype=torch.float32)
         self.weights = torch.as_tensor(self.layout.weights, dtype=torch.float32)
-        self.reference = torch.as_tensor(self.torso_reference(), dtype=torch.float32)
+        self.reference = self.torso_reference()
 
-    def torso_reference(self, n: int = 4096) -> np.ndarray:
-        """Mean torso-marker positions in the reference joint's frame over database frames ``[T, 3]``."""
+    def torso_reference(self, n: int = 8192) -> TorsoReference:
+        """Torso markers in the reference joint's frame over database frames (mean layout, no scaling)."""
         idx = np.random.default_rng(1).choice(self.frames, size=min(n, len(self.frames)), replace=False)
         rot, pos = self.db.local_pose(idx)
         g_rot, g_pos = fk(rot, pos, self.parents)
         x = lbs_layout(g_rot, g_pos, self.layout)[:, self.torso]
-        return reference_positions(g_rot[:, self.ref_joint], g_pos[:, self.ref_joint], x)
+        return build_reference(g_rot[:, self.ref_joint], g_pos[:, self.ref_joint], x)
 
     def pose(self, idx: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Global joint transforms ``[B, J, 3, 3]``, ``[B, J, 3]`` of database frames with scaled bones."""
@@ -183,7 +183,7 @@ class Stream:
         x, occluded = C.paper_noise(x, g, nz.paper)
         visible = ~occluded
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
-        ref = self.reference * scale[:, self.ref_joint, None, None]
+        ref = self.reference.scaled(scale[:, self.ref_joint])
         f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
         return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": z,
                 "clean": clean, "markers": x, "visible": visible, "reference": ref,

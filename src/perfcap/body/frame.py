@@ -5,11 +5,15 @@ The network works in a frame attached to the body, found from the raw markers be
 position in the reference joint's frame over the training database). The fit must survive the
 noise it is meant to precede, so it first drops outliers by rigidity: the torso markers' pairwise
 distances are nearly fixed, a shifted or swapped marker breaks its distances to the others, and the
-worst violator is dropped until every remaining pair agrees. Then a weighted Kabsch (SVD) fit on the
-survivors. Batched over leading axes in torch.
+worst violator is dropped until every remaining pair lies in the range seen over the database. Then a
+weighted Kabsch (SVD) fit on the survivors, each marker weighted by how rigidly it follows the
+reference joint over the database (pelvis markers count more than chest markers, which move with the
+spine), so the frame barely changes when some markers drop out. Batched in torch.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -18,11 +22,48 @@ TORSO_MARKERS = ("C7", "T10", "CLAV", "STRN", "LFWT", "RFWT", "LBWT", "RBWT")
 REFERENCE_JOINT = "Hips"
 
 
-def reference_positions(global_rot: np.ndarray, global_pos: np.ndarray, markers: np.ndarray) -> np.ndarray:
-    """Mean position ``[T, 3]`` of markers ``[F, T, 3]`` in the reference joint's frame
-    (``global_rot [F, 3, 3]``, ``global_pos [F, 3]`` of that joint)."""
-    local = np.einsum("fji,ftj->fti", global_rot, markers - global_pos[:, None])
-    return local.mean(0)
+@dataclass
+class TorsoReference:
+    """Torso markers in the reference joint's frame, as seen over a database.
+
+    ``positions [T, 3]`` mean positions (cm); ``weights [T]`` fit weights (inverse spread); ``lo``, ``hi``
+    ``[T, T]`` the range of pairwise distances (cm). Any of them may carry a leading batch axis.
+    """
+
+    positions: torch.Tensor
+    weights: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+
+    def scaled(self, s: torch.Tensor | float) -> "TorsoReference":
+        """The reference of an actor ``s`` times the size (``s``: a float or ``[B]``)."""
+        s = torch.as_tensor(s, dtype=self.positions.dtype)
+        s3 = s[..., None, None] if s.ndim else s
+        return TorsoReference(self.positions * s3, self.weights.expand(s.shape + self.weights.shape[-1:]),
+                              self.lo * s3, self.hi * s3)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k).numpy() for k in ("positions", "weights", "lo", "hi")}
+
+    @staticmethod
+    def from_dict(d: dict) -> "TorsoReference":
+        return TorsoReference(*(torch.as_tensor(np.asarray(d[k]), dtype=torch.float32)
+                                for k in ("positions", "weights", "lo", "hi")))
+
+
+def build_reference(joint_rot: np.ndarray, joint_pos: np.ndarray, markers: np.ndarray, floor_cm: float = 1.0,
+                    margin_cm: float = 3.0) -> TorsoReference:
+    """Reference from database frames: reference joint ``joint_rot [F, 3, 3]``, ``joint_pos [F, 3]`` and
+    clean torso markers ``[F, T, 3]`` (cm). Weights ``1 / (spread^2 + floor^2)``, normalized to mean 1;
+    distance range from the 0.1 and 99.9 percentiles, widened by ``margin_cm``."""
+    local = np.einsum("fji,ftj->fti", joint_rot, markers - joint_pos[:, None])
+    mean = local.mean(0)
+    spread2 = ((local - mean) ** 2).sum(-1).mean(0)
+    w = 1.0 / (spread2 + floor_cm ** 2)
+    d = np.linalg.norm(markers[:, :, None] - markers[:, None], axis=-1)
+    lo = np.percentile(d, 0.1, axis=0) - margin_cm
+    hi = np.percentile(d, 99.9, axis=0) + margin_cm
+    return TorsoReference(*(torch.as_tensor(a, dtype=torch.float32) for a in (mean, w / w.mean(), lo, hi)))
 
 
 def drop_violators(markers: torch.Tensor, visible: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
@@ -51,15 +92,6 @@ def drop_violators(markers: torch.Tensor, visible: torch.Tensor, lo: torch.Tenso
     return inl
 
 
-def rigid_inliers(markers: torch.Tensor, visible: torch.Tensor, reference: torch.Tensor,
-                  tol_cm: float = 5.0, tol_rel: float = 0.1) -> torch.Tensor:
-    """Torso outliers by rigidity: a pair violates when its distance differs from the reference's
-    (``reference [T, 3]``, or ``[B, T, 3]``) by more than ``tol_cm + tol_rel * reference distance``."""
-    ref_d = torch.cdist(reference, reference)
-    tol = tol_cm + tol_rel * ref_d
-    return drop_violators(markers, visible, ref_d - tol, ref_d + tol)
-
-
 def kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Weighted rigid fit ``target ≈ R @ source + t``.
 
@@ -80,18 +112,18 @@ def kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) ->
     return rot, ct - (rot @ cs[..., None])[..., 0]
 
 
-def fit_frame(markers: torch.Tensor, visible: torch.Tensor, reference: torch.Tensor, robust: bool = True,
+def fit_frame(markers: torch.Tensor, visible: torch.Tensor, ref: TorsoReference, robust: bool = True,
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local frame from torso markers ``[B, T, 3]`` (cm), ``visible [B, T]``, ``reference [T, 3]`` or ``[B, T, 3]``.
+    """Local frame from torso markers ``[B, T, 3]`` (cm) and ``visible [B, T]`` against ``ref``.
 
     Returns ``R [B, 3, 3]``, ``t [B, 3]`` (frame to world) and ``ok [B]`` (at least 3 inliers; where not,
     ``R`` is the identity and ``t`` the mean of the visible markers, and callers should fall back to a
     neighbouring frame).
     """
-    inl = rigid_inliers(markers, visible, reference) if robust else visible
+    inl = drop_violators(markers, visible, ref.lo, ref.hi) if robust else visible
     ok = inl.sum(-1) >= 3
-    w = inl.to(markers.dtype) + (~ok)[:, None].to(markers.dtype) * 1e-6  # keep SVD finite on failures
-    rot, t = kabsch(reference, markers, w)
+    w = inl.to(markers.dtype) * ref.weights + (~ok)[:, None].to(markers.dtype) * 1e-6  # finite SVD on failures
+    rot, t = kabsch(ref.positions, markers, w)
     eye = torch.eye(3, dtype=markers.dtype).expand_as(rot)
     vis_w = visible.to(markers.dtype)
     mean_vis = (vis_w[..., None] * markers).sum(-2) / vis_w.sum(-1, keepdim=True).clamp_min(1)

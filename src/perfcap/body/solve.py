@@ -22,7 +22,7 @@ from perfcap.anim import rotations as R
 from perfcap.anim.bvh import Bvh, pose_to_channels, write_bvh
 from perfcap.anim.filters import savgol
 from perfcap.anim.skeleton import Skeleton, fk
-from perfcap.body.frame import TORSO_MARKERS, drop_violators, fit_frame, to_world
+from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
 from perfcap.config import REPO_ROOT
@@ -38,7 +38,7 @@ class LoadedSolver:
     skeleton: Skeleton  # the training skeleton (joint names, parents, rest offsets)
     root_joint: int  # the joint carrying the root translation (Hips)
     joints: list[int]  # skeleton joints the network predicts, in output order
-    reference: torch.Tensor  # [T, 3] torso-marker reference positions (cm)
+    reference: TorsoReference  # torso markers in the reference joint's frame
     dist_lo: np.ndarray  # [M, M] pairwise marker distance range seen in training (cm)
     dist_hi: np.ndarray
 
@@ -71,7 +71,7 @@ def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
     skel = Skeleton(sk["names"], np.array(sk["parents"]), np.array(sk["offsets"]))
     layout = layout_from_dict(json.loads(ck["layout_json"]), str(p))
     return LoadedSolver(model, layout.for_skeleton(skel.names), skel, int(sk["root_joint"]), list(ck["solved_joints"]),
-                        torch.as_tensor(np.asarray(ck["reference"]), dtype=torch.float32),
+                        TorsoReference.from_dict(ck["reference"]),
                         np.asarray(ck["dist_lo"]), np.asarray(ck["dist_hi"]))
 
 
@@ -88,16 +88,16 @@ def remove_outliers(positions: torch.Tensor, visible: torch.Tensor, lo: np.ndarr
     return torch.cat(out)
 
 
-def torso_scale(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: torch.Tensor) -> float:
+def torso_scale(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: TorsoReference) -> float:
     """Actor size relative to the training reference: median ratio of torso pair distances."""
     d = torch.cdist(positions[:, torso], positions[:, torso])
-    ref_d = torch.cdist(reference, reference)
+    ref_d = torch.cdist(reference.positions, reference.positions)
     ok = inliers[:, torso, None] & inliers[:, None, torso] & (ref_d > 5.0)
     ratio = (d / ref_d.clamp_min(1e-6))[ok]
     return float(ratio.median()) if ratio.numel() else 1.0
 
 
-def local_frames(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: torch.Tensor
+def local_frames(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: TorsoReference
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-frame local frame ``R [F, 3, 3]``, ``t [F, 3]``; frames where the fit fails take the nearest good one."""
     rot, t, ok = fit_frame(positions[:, torso], inliers[:, torso], reference)
@@ -248,7 +248,7 @@ def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarr
     x_all = torch.as_tensor(positions, dtype=torch.float32)
     inl_all = remove_outliers(x_all, torch.as_tensor(~missing), solver.dist_lo, solver.dist_hi)
     scale = torso_scale(x_all, inl_all, torso, solver.reference)
-    reference = solver.reference * scale
+    reference = solver.reference.scaled(scale)
     config = layout.offsets if config is None else np.asarray(config, dtype=np.float64)
 
     from tqdm import tqdm

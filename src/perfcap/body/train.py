@@ -153,8 +153,11 @@ def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bo
     return Path(out)
 
 
-def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train (or resume) according to ``cfg``; returns the last metrics. Works under torchrun."""
+def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Train (or resume) according to ``cfg``; returns the last metrics. Works under torchrun.
+
+    ``stop_after``: stop abruptly after that many steps of this call, saving nothing more (a kill, for tests).
+    """
     ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     if ddp:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -192,7 +195,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
     joint_w = torch.tensor([float(cfg.joint_weights.get(db.skeleton.names[j], 1.0)) for j in joints])
     val_stream = make_stream(cfg, db, val_frames, seed=10_000 + cfg.seed)
-    extra = {"layout_json": layout.to_json(), "reference": stream.reference.numpy(), "solved_joints": joints,
+    extra = {"layout_json": layout.to_json(), "reference": stream.reference.to_dict(), "solved_joints": joints,
              "skeleton": {"names": db.skeleton.names, "parents": db.skeleton.parents.tolist(),
                           "offsets": db.skeleton.offsets.tolist(), "root_joint": db.root_joint},
              "dist_lo": dist_lo, "dist_hi": dist_hi}
@@ -209,7 +212,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     metrics: dict = {}
     t_start = time.time()
     t_log, n_log, loss_acc = time.time(), 0, 0.0
+    first_step = step
     while step < cfg.steps:
+        if stop_after is not None and step - first_step >= stop_after:
+            break
         if step % cfg.checkpoint_every == 0:
             seg_seed = cfg.seed * 1_000_003 + rank * 7919 + step // cfg.checkpoint_every
             stream.gen.manual_seed(seg_seed)
