@@ -50,7 +50,7 @@ TRAIN_VARIANTS = ["", "f1", "f2", "f3", "f5", "m1", "m2", "m4", "m5", "m6", "m7"
 MBROLA_TRAIN = {"en": ["us1", "us3", "en1"], "es": ["es1", "mx2", "vz1"], "pt": ["br1", "br4", "pt1"]}
 # held out: whole voices, one or more per language
 VAL_VOICES = {
-    "en": ["espeak:en-us+f4", "espeak:en-gb+m3", "mbrola:us2"],
+    "en": ["espeak:en-us+f4", "espeak:en+m3", "mbrola:us2"],
     "es": ["espeak:es+f4", "mbrola:es2"],
     "pt": ["espeak:pt-br+m3", "mbrola:br3"],
 }
@@ -199,10 +199,13 @@ def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, sh
                 bar.update(m)
                 done += m
                 continue
-            utts = []
+            utts, tries = [], 0
             while len(utts) < m:
+                tries += 1
+                if tries > 20 * m:
+                    raise PerfcapError(f"speech data: synthesis keeps failing for the {split} voices")
                 if split == "val":
-                    lang, eng, v = vs[(s * shard_size + len(utts)) % len(vs)]
+                    lang, eng, v = vs[(s * shard_size + tries) % len(vs)]
                 else:
                     lang, eng, v = _draw_voice(vs, srng)
                 text = " ".join(srng.choice(texts[lang]) for _ in range(srng.choice([1, 1, 2, 3])))
@@ -228,9 +231,9 @@ def load_split(folder: str | Path, split: str) -> list[dict]:
         raise PerfcapError(f"no training data in {Path(folder, split)}: run `perfcap speech generate-data`")
     out = []
     for f in files:
-        z = np.load(f)
-        meta = json.loads(str(z["meta"]))
-        ao, co = z["audio_off"], z["curve_off"]
+        with np.load(f) as z:  # read each array once (NpzFile re-reads on every access)
+            meta = json.loads(str(z["meta"]))
+            ao, co, audio, curves = z["audio_off"], z["curve_off"], z["audio"], z["curves"]
         for i, m in enumerate(meta):
-            out.append({"audio": z["audio"][ao[i]:ao[i + 1]], "curves": z["curves"][co[i]:co[i + 1]], "meta": m})
+            out.append({"audio": audio[ao[i]:ao[i + 1]], "curves": curves[co[i]:co[i + 1]], "meta": m})
     return out

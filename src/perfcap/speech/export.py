@@ -1,0 +1,65 @@
+"""Exports: named curves (JSON/CSV/TSV, ARKit or ICT spelling) and Rhubarb Lip Sync mouth cues.
+
+Rhubarb JSON: ``{"metadata": {"soundFile": ..., "duration": s}, "mouthCues": [{"start", "end", "value"}]}``;
+Rhubarb TSV: one ``start<TAB>shape`` line per cue (seconds, 2 decimals), the last line the end time with ``X``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from perfcap.anim import curves as curves_io
+from perfcap.anim.curves import Curves
+from perfcap.anim.io import write_text_atomic
+from perfcap.errors import PerfcapError
+from perfcap.speech.controls import to_arkit
+from perfcap.speech.rules import mouth_cues
+
+FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv")
+
+
+def rhubarb_json(cues: list[dict], duration: float, sound_file: str = "") -> str:
+    return json.dumps({"metadata": {"soundFile": sound_file, "duration": round(duration, 2)},
+                       "mouthCues": [{"start": round(c["start"], 2), "end": round(c["end"], 2), "value": c["value"]}
+                                     for c in cues]}, indent=1)
+
+
+def rhubarb_tsv(cues: list[dict], duration: float) -> str:
+    lines = [f"{c['start']:.2f}\t{c['value']}" for c in cues]
+    if not cues or cues[-1]["value"] != "X":
+        lines.append(f"{duration:.2f}\tX")
+    return "\n".join(lines) + "\n"
+
+
+def named(curves: Curves, names: str = "arkit") -> Curves:
+    """Curves with ARKit (``mouthSmileLeft``, one ``cheekPuff``) or ICT (``mouthSmile_L``) names."""
+    if names == "ict":
+        return curves
+    if names != "arkit":
+        raise PerfcapError(f"unknown name set {names!r} (arkit, ict)")
+    n, v = to_arkit(curves.values, curves.names)
+    return Curves(n, v, curves.fps, dict(curves.metadata))
+
+
+def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names: str = "arkit",
+          sound_file: str = "", cues: list[dict] | None = None, inputs=()) -> Path:
+    """Write ``curves`` (ICT names, :data:`perfcap.speech.controls.CONTROLS` order) in ``fmt``.
+
+    ``fmt``: ``json`` (curves + mouth cues), ``csv``/``tsv`` (curve table), ``rhubarb-json`` /
+    ``rhubarb-tsv`` (cues only). Default from the suffix (``.json``, ``.csv``, ``.tsv``).
+    """
+    out = Path(out)
+    fmt = fmt or {".csv": "csv", ".tsv": "tsv", ".txt": "rhubarb-tsv"}.get(out.suffix.lower(), "json")
+    if fmt not in FORMATS:
+        raise PerfcapError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
+    cues = cues if cues is not None else mouth_cues(curves.values, curves.fps)
+    if fmt == "rhubarb-json":
+        return write_text_atomic(out, rhubarb_json(cues, curves.duration, sound_file), inputs)
+    if fmt == "rhubarb-tsv":
+        return write_text_atomic(out, rhubarb_tsv(cues, curves.duration), inputs)
+    c = named(curves, names)
+    if fmt == "json":
+        c.metadata = {**c.metadata, "soundFile": sound_file, "names": names, "mouthCues": cues}
+    return curves_io.write(c, out, fmt, inputs)

@@ -1,0 +1,105 @@
+"""The 1D convolutional U-Net: MFCC frames in, animation curves out, both at 100 frames/s.
+
+    features [B, 39, T] -> inc -> down1 -> down2 -> down3 (bottleneck, T/8)
+                            |       |       |
+    curves  [B, C, T]  <- out <- up1  <-  up2  <-  up3       (skip connections concatenated)
+
+The first step folds pairs of 10 ms frames into channels (``fold`` = 2: ``[B, 78, T/2]``) and the output
+conv unfolds them back (``2 * C`` channels -> ``[B, C, T]``), so the U-Net runs at 50 Hz for half the cost
+while the curves keep the 10 ms grid. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time at each level, so the bottleneck
+sees about +-1 s of audio; the skips keep the 10 ms detail. The input is normalised by the training set's
+feature mean/std (buffers in the model). Output: sigmoid, 0..1 per control.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class UNetConfig:
+    n_in: int = 39
+    n_out: int = 23
+    widths: tuple[int, ...] = (48, 64, 96, 128)
+    kernel: int = 5
+    dropout: float = 0.1
+    fold: int = 2
+
+
+class Block(nn.Module):
+    def __init__(self, cin: int, cout: int, k: int, dropout: float = 0.0):
+        super().__init__()
+        self.c1 = nn.Conv1d(cin, cout, k, padding=k // 2, bias=False)
+        self.n1 = nn.BatchNorm1d(cout)
+        self.c2 = nn.Conv1d(cout, cout, k, padding=k // 2, bias=False)
+        self.n2 = nn.BatchNorm1d(cout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.gelu(self.n1(self.c1(x)))
+        return F.gelu(self.n2(self.c2(self.drop(x))))
+
+
+class UNet1D(nn.Module):
+    def __init__(self, cfg: UNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        w, k = cfg.widths, cfg.kernel
+        self.register_buffer("mean", torch.zeros(cfg.n_in))
+        self.register_buffer("std", torch.ones(cfg.n_in))
+        self.inc = Block(cfg.n_in * cfg.fold, w[0], k)
+        self.downs = nn.ModuleList(Block(w[i], w[i + 1], k, cfg.dropout) for i in range(len(w) - 1))
+        self.ups = nn.ModuleList(Block(w[i + 1] + w[i], w[i], k, cfg.dropout) for i in range(len(w) - 1))
+        self.out = nn.Conv1d(w[0], cfg.n_out * cfg.fold, 1)
+
+    @property
+    def stride(self) -> int:
+        """Time must be a multiple of this (the input is padded to it in :meth:`forward`)."""
+        return self.cfg.fold * 2 ** (len(self.cfg.widths) - 1)
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        """``feats`` ``[B, T, 39]`` (raw features) -> curves ``[B, T, n_out]`` in 0..1."""
+        T = feats.shape[1]
+        B, f = feats.shape[0], self.cfg.fold
+        x = ((feats - self.mean) / self.std).transpose(1, 2)
+        pad = (-T) % self.stride
+        if pad:
+            x = F.pad(x, (0, pad), mode="replicate")
+        Tp = x.shape[2]
+        # fold: [B, C, Tp] -> [B, C*f, Tp/f]
+        x = x.reshape(B, -1, Tp // f, f).permute(0, 1, 3, 2).reshape(B, -1, Tp // f)
+        x = self.inc(x)
+        skips = [x]
+        for d in self.downs:
+            x = d(F.max_pool1d(x, 2))
+            skips.append(x)
+        skips.pop()
+        for u in reversed(self.ups):
+            x = F.interpolate(x, scale_factor=2, mode="nearest")
+            x = u(torch.cat([x, skips.pop()], 1))
+        y = self.out(x)  # [B, n_out*f, Tp/f] -> unfold [B, n_out, Tp]
+        y = y.reshape(B, -1, f, Tp // f).permute(0, 1, 3, 2).reshape(B, -1, Tp)
+        return torch.sigmoid(y)[:, :, :T].transpose(1, 2)
+
+
+def save(model: UNet1D, path, extra: dict | None = None, half: bool = True) -> None:
+    """Save weights (fp16 when ``half``; normalisation buffers kept fp32) with the config and metadata."""
+    sd = {k: (v.half() if half and v.is_floating_point() and k not in ("mean", "std") else v)
+          for k, v in model.state_dict().items()}
+    cfg = asdict(model.cfg)
+    torch.save({"config": cfg, "state_dict": sd, "extra": extra or {}}, path)
+
+
+def load(path, map_location: str = "cpu") -> tuple[UNet1D, dict]:
+    """Load a model saved by :func:`save` (weights cast back to fp32), eval mode."""
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    cfg = dict(ck["config"])
+    cfg["widths"] = tuple(cfg["widths"])
+    m = UNet1D(UNetConfig(**cfg))
+    m.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()})
+    m.eval()
+    return m, ck.get("extra", {})
