@@ -145,7 +145,8 @@ class _Renderer:
     """One matplotlib figure with two views; ``frame(t)`` returns an RGB image ``[H, W, 3]`` uint8."""
 
     def __init__(self, skeleton: Skeleton, data: PreviewData, fps: float, show_names: bool,
-                 height_px: int = 432, max_width_px: int = 1920, title: str | None = None) -> None:
+                 height_px: int = 432, max_width_px: int = 1920, title: str | None = None,
+                 min_width_px: int = 560) -> None:
         import matplotlib
 
         matplotlib.use("Agg", force=False)
@@ -167,14 +168,15 @@ class _Renderer:
         if width > max_width_px:  # a long walk: shrink the scale, keep the aspect equal
             scale *= (max_width_px - left - gap - right) / (width - left - gap - right)
         ax_h = (hi[1] - lo[1]) * scale
-        w_px = int(np.ceil((left + sum(s * scale for s in spans) + gap + right) / 2) * 2)
+        w_needed = left + sum(s * scale for s in spans) + gap + right
+        w_px = int(np.ceil(max(w_needed, min_width_px) / 2) * 2)  # room for the title, counter and legend
         h_px = int(np.ceil(height_px / 2) * 2)
         self.size = (w_px, h_px)
         fig = Figure(figsize=(w_px / dpi, h_px / dpi), dpi=dpi)
         self.canvas = FigureCanvasAgg(fig)
         self.fig = fig
         y0 = bottom + (h_px - top - bottom - ax_h) / 2
-        x = left
+        x = left + (w_px - w_needed) / 2  # centred when the minimum width adds room
         self.axes = []
         for (view, hax), span in zip(VIEWS, spans):
             ax = fig.add_axes((x / w_px, y0 / h_px, span * scale / w_px, ax_h / h_px))
