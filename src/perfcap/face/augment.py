@@ -101,6 +101,9 @@ def photometric(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -
 def normalize(gray: np.ndarray) -> np.ndarray:
     """0..255 gray -> network input, per-crop standardised (robust to global light changes)."""
     g = np.asarray(gray, np.float32)
+    if g.ndim == 2:  # the tracking hot path: OpenCV is ~10x faster than numpy's reductions here
+        m, sd = cv2.meanStdDev(g)
+        return (g - np.float32(m[0, 0])) * np.float32(1.0 / (sd[0, 0] + 8.0))
     m, sd = g.mean(axis=(-2, -1), keepdims=True), g.std(axis=(-2, -1), keepdims=True)
     return (g - m) / (sd + 8.0)
 
@@ -110,7 +113,7 @@ def normalize(gray: np.ndarray) -> np.ndarray:
 
 def condition(rgb: np.ndarray, name: str) -> np.ndarray:
     """A strong, fixed change of conditions applied to a whole frame: ``darker``, ``blurred``,
-    ``recolored``, ``rescaled`` (downscaled to 40 % and back: a low-resolution camera) or ``none``."""
+    ``recolored``, ``rescaled`` (downscaled to 35 % and back up: a low-resolution camera) or ``none``."""
     if name == "none":
         return rgb
     x = rgb.astype(np.float32)
@@ -122,7 +125,7 @@ def condition(rgb: np.ndarray, name: str) -> np.ndarray:
         x = x * np.array([1.5, 0.8, 0.45], np.float32) + np.array([10, 0, -10], np.float32)
     elif name == "rescaled":
         h, w = rgb.shape[:2]
-        x = cv2.resize(cv2.resize(x, (int(w * 0.4), int(h * 0.4)), interpolation=cv2.INTER_AREA), (w, h))
+        x = cv2.resize(cv2.resize(x, (int(w * 0.35), int(h * 0.35)), interpolation=cv2.INTER_AREA), (w, h))
     else:
         raise ValueError(f"unknown condition {name}")
     return np.clip(x, 0, 255).astype(np.uint8)

@@ -43,7 +43,7 @@ class TrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup: int = 200
-    neg_frac: float = 0.08  # share of each batch that holds no face
+    neg_frac: float = 0.15  # share of each batch that holds no face
     augment: bool = True
     bf16: bool = True  # bfloat16 autocast for the forward/backward (fp32 master weights)
     seed: int = 0
@@ -63,13 +63,20 @@ def make_sample(
     """
     c = base if base is not None else crop_from_points(pts)
     if negative:
-        if rng.random() < 0.3:
-            g = rng.uniform(0, 255) + rng.normal(0, rng.uniform(5, 60), (size, size))
-            g = cv2_blur(g.astype(np.float32), rng.uniform(0, 3))
-            return normalize(np.clip(g, 0, 255)), np.zeros((0 if pts is None else len(pts), 2), np.float32)
+        u = rng.random()
+        if u < 0.45:  # noise: smooth or fine, grey or coloured, at a random scale
+            r = int(rng.choice([3, 6, 12, 24, 48, size]))
+            n = rng.uniform(0, 255, (r, r, 3)) if rng.random() < 0.7 else rng.uniform(0, 255, (r, r, 1)).repeat(3, 2)
+            img = cv2_resize(n.astype(np.float32), size)
+            g = photometric(np.clip(img, 0, 255).astype(np.uint8), aug, rng)
+            if rng.random() < 0.3:  # noise over an off-face crop
+                a = rng.uniform(0, 2 * np.pi)
+                c2 = Crop(c.cx + c.size * np.cos(a), c.cy + c.size * np.sin(a), c.size, 0.0)
+                g = 0.5 * g + 0.5 * to_gray(warp(rgb, crop_matrix(c2, size), size))
+            return normalize(g), np.zeros((0 if pts is None else len(pts), 2), np.float32)
         a = rng.uniform(0, 2 * np.pi)
         d = rng.uniform(0.75, 1.3) * c.size
-        c = Crop(c.cx + d * np.cos(a), c.cy + d * np.sin(a), c.size * rng.uniform(0.6, 1.6), rng.uniform(-0.5, 0.5))
+        c = Crop(c.cx + d * np.cos(a), c.cy + d * np.sin(a), c.size * rng.uniform(0.5, 1.6), rng.uniform(-0.5, 0.5))
     else:
         c = jitter_crop(c, aug, rng)
     m = crop_matrix(c, size)
@@ -78,10 +85,11 @@ def make_sample(
     return normalize(img), tgt
 
 
-def cv2_blur(g: np.ndarray, sigma: float) -> np.ndarray:
+def cv2_resize(img: np.ndarray, size: int) -> np.ndarray:
     import cv2
 
-    return cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0.3 else g
+    interp = cv2.INTER_CUBIC if img.shape[0] < size else cv2.INTER_AREA
+    return cv2.resize(img, (size, size), interpolation=interp)
 
 
 def _lr(step: int, cfg: TrainConfig) -> float:

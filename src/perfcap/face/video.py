@@ -1,7 +1,8 @@
 """Frame-accurate video reading (PyAV), plus a small writer for overlays.
 
-Frames are numbered 0, 1, 2, ... in decode (presentation) order from the start of the file; frame ``i``
-is the ``i``-th decoded picture, whatever the container's timestamps say. Images are ``uint8`` arrays
+Frames are numbered 0, 1, 2, ... in presentation order from the start of the file; frame ``i`` is the
+``i``-th decoded picture (reading from a later frame seeks and numbers frames by their timestamps, which
+agrees for constant-frame-rate video; the tests check it on franck). Images are ``uint8`` arrays
 ``[height, width, 3]`` in RGB order.
 """
 
@@ -56,13 +57,16 @@ def video_info(path: str | os.PathLike) -> VideoInfo:
 
 
 def iter_frames(
-    path: str | os.PathLike, start: int = 0, stop: int | None = None, step: int = 1, gray: bool = False
+    path: str | os.PathLike, start: int = 0, stop: int | None = None, step: int = 1, gray: bool = False,
+    seek: bool = True,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(index, image)`` for frames ``start, start+step, ...`` below ``stop``.
 
-    Decodes sequentially (no keyframe seeking), so indices are exact. ``image`` is ``[H, W, 3]`` RGB
-    ``uint8``, or ``[H, W]`` when ``gray``. A decode error in the middle of a file raises ``PerfcapError``
-    naming the frame.
+    With ``seek`` and ``start`` > 0 it jumps to the keyframe before ``start`` and numbers frames by their
+    timestamps (``round((pts - first_pts) * time_base * fps)``), which is exact for constant-rate video;
+    otherwise (or when timestamps are missing) it decodes from the first frame and counts. ``image`` is
+    ``[H, W, 3]`` RGB ``uint8``, or ``[H, W]`` when ``gray``. A decode error in the middle of a file raises
+    ``PerfcapError`` naming the frame.
     """
     c = _open(path)
     fmt = "gray" if gray else "rgb24"
@@ -70,9 +74,21 @@ def iter_frames(
     try:
         s = c.streams.video[0]
         s.thread_type = "AUTO"
+        fps = float(s.average_rate or 0)
+        tb = float(s.time_base) if s.time_base else 0.0
+        first = s.start_time if s.start_time is not None else 0
+        use_pts = seek and start > 0 and fps > 0 and tb > 0
+        if use_pts:
+            c.seek(int(first + (start - 1) / fps / tb), backward=True, any_frame=False, stream=s)
         try:
             for frame in c.decode(s):
-                i += 1
+                if use_pts and frame.pts is not None:
+                    i = int(round((frame.pts - first) * tb * fps))
+                else:
+                    if use_pts:  # no timestamps after all: start over and count
+                        yield from iter_frames(path, start, stop, step, gray, seek=False)
+                        return
+                    i += 1
                 if stop is not None and i >= stop:
                     break
                 if i < start or (i - start) % step:
@@ -102,7 +118,8 @@ def read_frames(
     stop = None if want is None else int(want[-1]) + 1
     wanted = None if want is None else set(want.tolist())
     idx, imgs = [], []
-    for i, img in iter_frames(path, 0, stop, 1, gray=gray):
+    first = 0 if want is None else int(want[0])
+    for i, img in iter_frames(path, first, stop, 1, gray=gray):
         if wanted is None or i in wanted:
             idx.append(i)
             imgs.append(img)
