@@ -315,20 +315,31 @@ def _write_mp4(tmp: Path, frames: Iterable[np.ndarray], size: tuple[int, int], f
 
 
 def _write_gif(tmp: Path, frames: Iterable[np.ndarray], fps: float) -> None:
-    from PIL import Image
+    """Stream frames into an animated GIF, one frame in memory at a time (long takes stay cheap).
 
-    images: list = []
-    palette = None
-    for img in frames:
-        im = Image.fromarray(img, "RGB")
-        if palette is None:  # one palette for the whole take: few colours, fast and no flicker
-            palette = im.quantize(colors=64, method=Image.Quantize.MEDIANCUT)
-            images.append(palette)
-        else:
-            images.append(im.quantize(palette=palette, dither=Image.Dither.NONE))
+    One palette, made from the first frame, serves the whole take: the preview has few colours, and a
+    shared palette is fast and does not flicker.
+    """
+    from PIL import GifImagePlugin, Image
+
     duration_ms = max(20, int(round(1000.0 / fps / 10.0)) * 10)  # GIF delays are in 1/100 s
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0,
-                   optimize=False, disposal=1)
+    palette = None
+    with open(tmp, "wb") as fp:
+        for img in frames:
+            im = Image.fromarray(img, "RGB")
+            if palette is None:
+                palette = im.quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+                frame = palette
+                header, _ = GifImagePlugin.getheader(frame, None, {"loop": 0, "duration": duration_ms})
+                for chunk in header:
+                    fp.write(chunk)
+            else:
+                frame = im.quantize(palette=palette, dither=Image.Dither.NONE)
+            for chunk in GifImagePlugin.getdata(frame, (0, 0), duration=duration_ms, disposal=1):
+                fp.write(chunk)
+        if palette is None:
+            raise PerfcapError("preview: no frames to write")
+        fp.write(b";")  # GIF trailer
 
 
 # ---------------------------------------------------------------- public API
