@@ -231,19 +231,19 @@ def build_layout(sk, gr, gp, sp: list[Spec], x: np.ndarray) -> Layout:
     return Layout(list(ORDER), list(sk.names), joints, weights, offsets, descs)
 
 
-def targets(reals: list[lc.PairStats], synth_stature: float, keep: float = 0.6):
-    """Per pair, the interval (cm, Bandai scale) meeting the bar on every capture where one exists,
-    else on the first capture (CMU 85_02) alone; shrunk to ``keep`` of its width (log scale) for slack.
-    Returns ``lo``, ``hi`` ``[pairs]`` and ``both`` ``[pairs]`` bool (the bar can be met on all captures)."""
-    tol = lc.TOLERANCE
+def targets(reals: list[lc.PairStats], synth_stature: float, tol_first: float = 0.085, tol_rest: float = 0.09):
+    """Per pair, the interval (cm, Bandai scale) to aim for: within ``tol_first`` of the first capture
+    (CMU 85_02, which the tests hold to the bar) and within ``tol_rest`` of the others where that
+    intersection exists, else within ``tol_first`` of the first capture alone.
+    Returns ``lo``, ``hi`` ``[pairs]`` and ``both`` ``[pairs]`` bool (all captures can be met)."""
     scaled = np.array([r.medians * synth_stature / r.stature_cm for r in reals])  # [captures, pairs]
-    lo = np.log((scaled * (1 - tol)).max(0))
-    hi = np.log((scaled * (1 + tol)).min(0))
-    both = lo < hi - 0.01
-    lo = np.where(both, lo, np.log(scaled[0] * (1 - tol)))
-    hi = np.where(both, hi, np.log(scaled[0] * (1 + tol)))
-    mid, half = (lo + hi) / 2, (hi - lo) / 2 * keep
-    return np.exp(mid - half), np.exp(mid + half), both
+    tol = np.array([tol_first] + [tol_rest] * (len(reals) - 1))[:, None]
+    lo = (scaled * (1 - tol)).max(0)
+    hi = (scaled * (1 + tol)).min(0)
+    both = lo < hi * 0.995
+    lo = np.where(both, lo, scaled[0] * (1 - tol_first))
+    hi = np.where(both, hi, scaled[0] * (1 + tol_first))
+    return lo, hi, both
 
 
 def fit(x0: np.ndarray, names: list[str], pairs, lo, hi, corr: np.ndarray, sigma_cm: float = 2.5,
@@ -261,7 +261,16 @@ def fit(x0: np.ndarray, names: list[str], pairs, lo, hi, corr: np.ndarray, sigma
         r = np.maximum(0, np.log(lo * k) - np.log(d)) + np.maximum(0, np.log(d) - np.log(hi * k))
         return np.concatenate([r / 0.002, z / sigma_cm])
 
-    sol = least_squares(res, np.zeros(x0.size), method="trf")
+    # Sparsity: a pair residual depends on its two markers and (through the stature) on the Y of the
+    # head and foot markers; a regularization residual on its own coordinate.
+    n = x0.size
+    sparsity = np.zeros((len(pairs) + n, n), dtype=bool)
+    for p, (a, b) in enumerate(zip(ia, ib)):
+        sparsity[p, 3 * a:3 * a + 3] = sparsity[p, 3 * b:3 * b + 3] = True
+    for m in lc.HEAD_MARKERS + lc.FOOT_MARKERS:
+        sparsity[:len(pairs), 3 * names.index(m) + 1] = True
+    sparsity[len(pairs):] = np.eye(n, dtype=bool)
+    sol = least_squares(res, np.zeros(n), method="trf", jac_sparsity=sparsity)
     return x0 + sol.x.reshape(x0.shape)
 
 
@@ -290,8 +299,9 @@ def main(argv: list[str] | None = None) -> int:
         pairs = lc.segment_pairs(names)
         corr = np.ones(len(pairs))
         stat = ref_stature_fn(names)
+        poses = lc.load_poses(takes)
         for it in range(3):
-            synth = lc.synthetic_stats(layout, takes)
+            synth = lc.synthetic_stats(layout, poses)
             # pose-dependent pairs: ratio of the synthetic median to the reference-pose distance
             lay_names = layout.names
             xr = np.array([x[names.index(n)] for n in lay_names])
@@ -310,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
             layout = build_layout(sk, gr, gp, sp, x)
         moved = np.linalg.norm(x - x_anat, axis=1)
         print("calibration moved markers by (cm): " + ", ".join(f"{n} {d:.1f}" for n, d in zip(names, moved)))
-        synth = lc.synthetic_stats(layout, takes)
+        synth = lc.synthetic_stats(layout, poses)
         print(lc.format_table(synth, reals))
     write_layout(args.output, layout)
     print(f"wrote {args.output}")

@@ -228,7 +228,8 @@ def _read_csv(path: Path) -> MarkerTake:
             data[i] = [float(v) if v.strip() else np.nan for v in row[2:]]
         except ValueError:
             raise PerfcapError(f"{path}: line {i + 2}: not a number") from None
-    rate = 1.0 / float(np.median(np.diff(times))) if len(times) > 1 else 0.0
+    span = float(times[-1] - times[0]) if len(times) > 1 else 0.0
+    rate = (len(times) - 1) / span if span > 0 else 0.0
     if not rate > 0:
         raise PerfcapError(f"{path}: needs at least two frames with increasing time_s to know the rate")
     return _finish(path, names, data.reshape(len(times), len(names), 3), None, "cm", rate, "y")
@@ -240,7 +241,7 @@ def _write_csv(path: Path, take: MarkerTake) -> None:
     w.writerow(["frame", "time_s"] + [f"{n}.{a}" for n in take.names for a in "xyz"])
     for f in range(take.num_frames):
         vals = ["" if take.missing[f, m] else f"{v:.4f}" for m in range(take.num_markers) for v in take.positions[f, m]]
-        w.writerow([f, f"{f / take.rate_hz:.6f}"] + vals)
+        w.writerow([f, f"{f / take.rate_hz:.9f}"] + vals)
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue())
 
@@ -283,7 +284,7 @@ def _write_trc(path: Path, take: MarkerTake) -> None:
     mm = take.positions * 10.0
     for i in range(f):
         vals = ["" if take.missing[i, m] else f"{v:.3f}" for m in range(n) for v in mm[i, m]]
-        out.append("\t".join([str(i + 1), f"{i / take.rate_hz:.6f}"] + vals))
+        out.append("\t".join([str(i + 1), f"{i / take.rate_hz:.9f}"] + vals))
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(out) + "\n")
 

@@ -131,24 +131,29 @@ def skin(global_rot: np.ndarray, global_pos: np.ndarray, layout: Layout) -> np.n
         return (layout.weights[..., None] * x).sum(-2)
 
 
-def synthetic_markers(path: str | Path, layout: Layout, frame_step: int = 2) -> np.ndarray:
-    """Layout markers ``[frames, markers, 3]`` (cm) skinned onto a BVH take, every ``frame_step``-th frame."""
-    bvh = read_bvh(path)
-    lay = layout.for_skeleton(bvh.skeleton.names)
-    lr, lp = bvh.local_pose()
-    gr, gp = fk(lr[::frame_step], lp[::frame_step], bvh.skeleton.parents)
-    return skin(gr, gp, lay)
+def load_poses(takes: list[str | Path], frame_step: int = 2) -> list[tuple[list[str], np.ndarray, np.ndarray]]:
+    """Per take: joint names, global rotations ``[frames, joints, 3, 3]`` and positions ``[frames, joints, 3]``
+    (cm), every ``frame_step``-th frame (FK once, reused for any layout)."""
+    out = []
+    for t in takes:
+        bvh = read_bvh(t)
+        lr, lp = bvh.local_pose()
+        gr, gp = fk(lr[::frame_step], lp[::frame_step], bvh.skeleton.parents)
+        out.append((list(bvh.skeleton.names), gr, gp))
+    return out
 
 
-def synthetic_stats(layout: Layout, takes: list[str | Path], frame_step: int = 2) -> PairStats:
-    """Pair medians and stature with the layout skinned onto ``takes`` (all frames pooled)."""
+def synthetic_stats(layout: Layout, takes: list, frame_step: int = 2) -> PairStats:
+    """Pair medians and stature with the layout skinned onto ``takes`` (BVH paths, or :func:`load_poses`
+    output), all frames pooled."""
     if not takes:
         raise PerfcapError("layout check: no BVH takes to synthesize markers on")
-    pos = np.concatenate([synthetic_markers(t, layout, frame_step) for t in takes])
+    poses = takes if isinstance(takes[0], tuple) else load_poses(takes, frame_step)
+    pos = np.concatenate([skin(gr, gp, layout.for_skeleton(names)) for names, gr, gp in poses])
     miss = np.zeros(pos.shape[:2], dtype=bool)
     pairs = segment_pairs(layout.names)
     return PairStats(pairs, pair_medians(pos, miss, layout.names, pairs),
-                     marker_stature(pos, miss, layout.names), f"{len(takes)} BVH takes")
+                     marker_stature(pos, miss, layout.names), f"{len(poses)} BVH takes")
 
 
 def default_takes(n: int = 30) -> list[Path]:
