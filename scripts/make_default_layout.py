@@ -55,6 +55,12 @@ class Spec:
     skin: tuple  # ((joint, weight), ...)
 
 
+# Skinning: each marker is rigid to the bone it sits on, except that markers on a joint line (KNE on the
+# knee flexion axis, ANK at the ankle, the wrist bar on the wrist flexion axis) are skinned to the distal
+# joint, where they sit near its origin: a hinge moves them little either way, and they follow the joint
+# when bone lengths are resampled. ELB blends the upper arm and forearm half and half (the Bandai
+# forearm twist lives in the elbow joint, which would carry an elbow marker round with pronation).
+
 # Limb frames: bone (from, to) and the joint whose flexion axis gives "lateral", per side.
 LIMB_FRAMES = {
     "thigh": (("UpperLeg", "LowerLeg"), "LowerLeg"),
@@ -90,11 +96,11 @@ def specs() -> list[Spec]:
             Spec(f"{side}THI", f"{word} thigh: lateral thigh, lower half", "thigh" + S,
                  ("UpperLeg" + S, "LowerLeg" + S, t_thi), (0.0, 0.0, 7.5), (("UpperLeg" + S, 1.0),)),
             Spec(f"{side}KNE", f"{word} knee: lateral femoral epicondyle, on the flexion axis", "thigh" + S,
-                 ("LowerLeg" + S,), (0.0, 1.0, 5.5), (("UpperLeg" + S, 1.0),)),
+                 ("LowerLeg" + S,), (0.0, 1.0, 5.5), (("LowerLeg" + S, 1.0),)),
             Spec(f"{side}SHN", f"{word} shin: lateral shank, lower half", "shank" + S,
                  ("LowerLeg" + S, "Foot" + S, t_shn), (1.0, 0.0, 5.5), (("LowerLeg" + S, 1.0),)),
             Spec(f"{side}ANK", f"{word} ankle: lateral malleolus", "shank" + S, ("Foot" + S,),
-                 (0.0, 0.5, 3.8), (("LowerLeg" + S, 1.0),)),
+                 (0.0, 0.5, 3.8), (("Foot" + S, 1.0),)),
             Spec(f"{side}HEE", f"{word} heel: back of the calcaneus, behind and below the ankle", "body",
                  ("Foot" + S,), (-7.5, -6.5, 0.0), (("Foot" + S, 1.0),)),
             Spec(f"{side}TOE", f"{word} toe: top of the forefoot over the second metatarsal head", "body",
@@ -106,13 +112,13 @@ def specs() -> list[Spec]:
             Spec(f"{side}UPA", f"{word} upper arm: lateral upper arm, mid humerus", "upperarm" + S,
                  ("UpperArm" + S, "LowerArm" + S, t_upa), (-1.0, 0.0, 5.0), (("UpperArm" + S, 1.0),)),
             Spec(f"{side}ELB", f"{word} elbow: lateral humeral epicondyle, on the flexion axis", "upperarm" + S,
-                 ("LowerArm" + S,), (-1.0, 0.5, 4.0), (("UpperArm" + S, 1.0),)),
+                 ("LowerArm" + S,), (-1.0, 0.5, 4.0), (("LowerArm" + S, 0.5), ("UpperArm" + S, 0.5))),
             Spec(f"{side}FRM", f"{word} forearm: dorsal forearm, mid radius", "forearm" + S,
                  ("LowerArm" + S, "Hand" + S, t_frm), (3.5, 0.0, 1.0), (("LowerArm" + S, 1.0),)),
             Spec(f"{side}WRA", f"{word} wrist bar, thumb side (radial styloid)", "forearm" + S, ("Hand" + S,),
-                 (0.0, 0.5, 7.0), (("LowerArm" + S, 1.0),)),
+                 (0.0, 0.5, 7.0), (("Hand" + S, 1.0),)),
             Spec(f"{side}WRB", f"{word} wrist bar, little-finger side (ulnar styloid)", "forearm" + S,
-                 ("Hand" + S,), (0.0, 0.5, -7.0), (("LowerArm" + S, 1.0),)),
+                 ("Hand" + S,), (0.0, 0.5, -7.0), (("Hand" + S, 1.0),)),
             Spec(f"{side}FIN", f"{word} finger: back of the hand below the middle knuckle", "hand" + S,
                  ("Hand" + S,), (2.0, -7.5, 0.5), (("Hand" + S, 1.0),)),
         ]
