@@ -129,4 +129,4 @@ def test_validation_takes_are_the_models_held_out_ones(tiny_model, small_db):
     assert [Path(p).name.split(".")[0] for p in paths] == names
     with pytest.raises(PerfcapError, match="not found"):
         E.find_takes(["no-such-take"])
-    assert E.pick_evenly(list(range(10)), 3) == [0, 4, 9] or E.pick_evenly(list(range(10)), 3) == [0, 5, 9]
+    assert E.pick_evenly(list(range(10)), 3) == [0, 4, 9] and E.pick_evenly([1, 2], None) == [1, 2]

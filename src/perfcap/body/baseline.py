@@ -51,6 +51,7 @@ except ImportError:  # pragma: no cover - only while solve.py does not exist
         local_rot: np.ndarray  # [F, J, 3, 3]
         root_pos: np.ndarray  # [F, 3] cm, the root joint's local position channels
         rate_hz: float
+        inliers: np.ndarray | None = None  # [F, M] markers the solve used
 
 
 def root_joint_of(skeleton: Skeleton) -> int:
@@ -253,7 +254,7 @@ def solve_baseline(
     rate; ``restarts``: random restarts of the first frame's fit (it starts from the rest pose, far from
     the take's, and plain least squares has local minima such as a limb bent the wrong way); ``config``: ``[M, K, 3]`` marker offsets (cm), default the layout's mean. ``damping_*``: residual
     weight of the change from the previous frame (cm per rad of joint rotation, cm per cm of root motion).
-    Returns a :class:`Solution` on ``skeleton``.
+    Returns a :class:`Solution` on ``skeleton`` (``inliers``: the visible markers, all of which it used).
     """
     positions = np.asarray(positions, dtype=np.float64)
     missing = np.asarray(missing, dtype=bool)
@@ -310,4 +311,4 @@ def solve_baseline(
     local_pos[:, root] = root_pos
     global_rot, global_pos = fk(local_rot, local_pos, skeleton.parents)
     return Solution(skeleton=skeleton, global_rot=global_rot, global_pos=global_pos, local_rot=local_rot,
-                    root_pos=root_pos, rate_hz=float(rate_hz))
+                    root_pos=root_pos, rate_hz=float(rate_hz), inliers=~missing)
