@@ -232,7 +232,7 @@ def mouth_shapes(values: np.ndarray) -> np.ndarray:
 def mouth_cues(values: np.ndarray, fps: float, min_frames: int = 2) -> list[dict]:
     """Rhubarb-style cues ``[{"start": s, "end": s, "value": "A".."H"|"X"}]`` from curves at ``fps`` Hz.
 
-    Runs shorter than ``min_frames`` are merged into the previous cue.
+    Runs shorter than ``min_frames`` are merged into the previous cue, except closures (``A``).
     """
     return shapes_to_cues(mouth_shapes(values), fps, min_frames)
 
@@ -247,7 +247,7 @@ def shapes_to_cues(shapes: np.ndarray, fps: float, min_frames: int = 2) -> list[
             cues.append([k, k + 1, str(s)])
     merged: list[list] = []
     for c in cues:
-        if merged and (c[1] - c[0] < min_frames or merged[-1][2] == c[2]):
+        if merged and ((c[1] - c[0] < min_frames and c[2] != "A") or merged[-1][2] == c[2]):
             merged[-1][1] = c[1]
         else:
             merged.append(c)
