@@ -57,7 +57,11 @@ def test_occluded_markers_visible_joints_still_solved(take):
     err = _pos_err_mm(sol, g_pos)
     legs_torso = [skel.index(n) for n in ("Hips", "Spine", "Chest", "Neck", "Head", "UpperLeg_L", "LowerLeg_L",
                                           "Foot_L", "UpperLeg_R", "LowerLeg_R", "Foot_R", "LowerArm_R")]
-    assert err[:, legs_torso].mean() < 3.0 and err[:, legs_torso].max() < 15.0
+    e = err[:, legs_torso]
+    # a random 15 % can leave a foot or a shank with too few markers for a frame: allow rare glitches
+    assert e.mean() < 3.0 and np.percentile(e, 98) < 5.0, (e.mean(), np.percentile(e, 98))
+    torso = [skel.index(n) for n in ("Hips", "Chest", "Head")]
+    assert err[5:15, torso].max() < 5.0  # while the left forearm is lost
 
 
 def test_analytic_jacobian_matches_finite_differences(take, layout):
