@@ -126,3 +126,20 @@ def test_write_refuses_input(cmu, tmp_path):
     p = write_markers(tmp_path / "a.npz", cmu)
     with pytest.raises(PerfcapError, match="input"):
         write_markers(p, cmu, inputs=(p,))
+
+
+def test_whole_c3d_sample_suite_reads():
+    """Every file of the C3D sample suite is read by ezc3d or the c3d fallback (SGI/MIPS included)."""
+    files = sorted(shared_path("data", "mocap", "c3d-test-suite").rglob("*.c3d"))
+    assert len(files) >= 20
+    for f in files:
+        t = read_markers(f)
+        assert t.positions.shape == (t.num_frames, t.num_markers, 3) and t.rate_hz > 0, f
+        assert np.all(np.isfinite(t.positions)), f
+
+
+def test_real_gaps_are_flagged_missing():
+    t = read_markers(shared_path("data", "mocap", "real", "kinematics_basket_sprint.c3d"))
+    assert t.num_markers == 26 and t.rate_hz == 120.0
+    assert t.missing.mean() == pytest.approx(0.388, abs=0.005)  # the README's 38.8 %
+    assert np.all(t.positions[t.missing] == 0)

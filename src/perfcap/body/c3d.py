@@ -109,12 +109,21 @@ def _finish(path: Path, labels: list[str], xyz: np.ndarray, residual: np.ndarray
 
 
 def _expected_frames(path: Path) -> int | None:
-    """Frame count announced by the file's header/parameters (c3d package), None if unknown."""
+    """Frame count the file's header announces (read with the ``c3d`` package), None if unknown.
+
+    The header's first/last frame words are 16-bit; where the last one is saturated the (32-bit)
+    ``POINT:FRAMES`` parameter is used when present.
+    """
     try:
         import c3d as c3dpkg
         with open(path, "rb") as h, warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return int(c3dpkg.Reader(h).frame_count)
+            r = c3dpkg.Reader(h)
+            first, last = int(r.header.first_frame), int(r.header.last_frame)
+            if 0 < last < 65535 and last >= first:
+                return last - first + 1
+            par = r.get("POINT:FRAMES")
+            return int(par.int32_value) if par is not None else None
     except Exception:  # noqa: BLE001 - only a consistency check
         return None
 
