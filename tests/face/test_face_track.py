@@ -11,7 +11,9 @@ from perfcap.face.evaluate import metrics, nme, still_mask
 from perfcap.face.labels import load_labels
 from perfcap.face.train import time_split
 
-from .conftest import MODEL
+from perfcap.config import REPO_ROOT
+
+MODEL = REPO_ROOT / "models" / "face" / "franck.pt"
 
 
 def test_split():

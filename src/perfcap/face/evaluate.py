@@ -61,13 +61,15 @@ def run_tracker(tr: Tracker, frames: list[tuple[int, np.ndarray]], fps: float) -
     """Track in-memory frames; returns ``(filtered [N, K, 2], raw, frames/s of crop+net)``."""
     k = tr.model.cfg.n_points
     raw = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _, pts, _, _ in tr.track_frames(iter(frames)):
         raw.append(np.full((k, 2), np.nan, np.float32) if pts is None else pts)
-    dt = time.perf_counter() - t0
     raw_a = np.stack(raw).astype(np.float32)
     found = np.isfinite(raw_a).all(axis=(1, 2))
-    return filter_points(raw_a, found, fps, tr.smooth), raw_a, len(frames) / dt
+    out = filter_points(raw_a, found, fps, tr.smooth)
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    run_tracker.last_cpu_fps = len(frames) / max(dc, 1e-9)
+    return out, raw_a, len(frames) / dt
 
 
 def evaluate(
@@ -89,7 +91,7 @@ def evaluate(
     gt = np.full((len(idx), lab.n_points, 2), np.nan, np.float32)
     gt[have] = lab.points[[row[int(f)] for f in idx[have]]]
     rep: dict = {"video": str(video), "split": split, "frames": [a, b], "labelled_frames": int(have.sum()),
-                 "model": str(model), "smooth": smooth}
+                 "model": str(model), "smooth": smooth, "threads": threads}
 
     def score(pred: np.ndarray) -> dict:
         return metrics(pred[have], gt[have])
@@ -102,6 +104,7 @@ def evaluate(
     rep["filtered"] = score(filt)
     rep["raw"] = score(raw)
     rep["fps_crop_net"] = fps
+    rep["fps_crop_net_cpu"] = run_tracker.last_cpu_fps
     still = still_mask(np.where(have[:, None, None], gt, np.nan)) & have
     rep["still_frames"] = int(still.sum())
     rep["jitter"] = {"labels": jitter(gt, gt, still), "raw": jitter(raw, gt, still), "filtered": jitter(filt, gt, still)}
@@ -142,7 +145,8 @@ def format_report(rep: dict) -> str:
         f"failure rate @0.08 {f['failure_rate']:.4f}, lost {f['lost_rate']:.4f}, mean IOD {rep['iod_px']:.1f} px",
         f"jitter on {rep['still_frames']} still frames (frame-to-frame motion / IOD): labels "
         f"{rep['jitter']['labels']:.4f}, raw {rep['jitter']['raw']:.4f}, filtered {rep['jitter']['filtered']:.4f}",
-        f"speed (crop + net + tracking logic, frames in memory): {rep['fps_crop_net']:.0f} frames/s; "
+        f"speed (crop + net + filter, frames in memory, {rep.get('threads', 1)} thread): {rep['fps_crop_net']:.0f} "
+        f"frames/s wall, {rep['fps_crop_net_cpu']:.0f} per CPU-second; "
         f"bf16 inference: NME {rep['bf16_inference']['nme']:.4f} at {rep['bf16_inference']['fps']:.0f} frames/s",
     ]
     if "labeller_floor" in rep:
