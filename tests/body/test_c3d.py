@@ -92,7 +92,7 @@ def test_map_to_layout_prefixes_case_unknown_and_absent():
     pos = np.arange(f * 4 * 3, dtype=float).reshape(f, 4, 3)
     miss = np.zeros((f, 4), bool)
     miss[1, 3] = True
-    take = MarkerTake([strip_prefix(n) for n in names], pos, miss, 120.0)
+    take = MarkerTake(names, pos, miss, 120.0)  # prefixes left on: map_to_layout strips them too
     p, m = map_to_layout(take, layout)
     assert p.shape == (f, layout.num_markers, 3) and m.shape == (f, layout.num_markers)
     i = layout.index
