@@ -143,3 +143,13 @@ def test_real_gaps_are_flagged_missing():
     assert t.num_markers == 26 and t.rate_hz == 120.0
     assert t.missing.mean() == pytest.approx(0.388, abs=0.005)  # the README's 38.8 %
     assert np.all(t.positions[t.missing] == 0)
+
+
+@pytest.mark.parametrize("up", ["x", "y", "z"])
+def test_up_axis_mappings_are_rotations(up):
+    from perfcap.body.c3d import from_y_up, to_y_up
+    e = np.eye(3)
+    m = to_y_up(e, up)  # rows: images of the file's X, Y, Z axes
+    assert np.allclose(m @ m.T, np.eye(3)) and np.isclose(np.linalg.det(m), 1.0)
+    assert np.allclose(m["xyz".index(up)], [0, 1, 0])  # the file's up axis becomes +Y
+    np.testing.assert_allclose(from_y_up(to_y_up(e * 3.0, up), up), e * 3.0)

@@ -67,14 +67,17 @@ def strip_prefix(label: str) -> str:
 def to_y_up(xyz: np.ndarray, up: str) -> np.ndarray:
     """Map ``[..., 3]`` points from a file whose up axis is ``up`` (``'z'`` or ``'y'``) to Y up.
 
-    ``'z'``: ``(x, y, z) -> (x, z, -y)`` (rotation of -90 degrees about X); ``'y'``: unchanged.
+    ``'z'``: ``(x, y, z) -> (x, z, -y)`` (rotation of -90 degrees about X); ``'x'``: ``(x, y, z) -> (-y, x, z)``
+    (rotation of +90 degrees about Z); ``'y'``: unchanged. All keep handedness.
     """
     up = up.lower()
     if up == "y":
         return xyz
     if up == "z":
         return np.stack([xyz[..., 0], xyz[..., 2], -xyz[..., 1]], axis=-1)
-    raise PerfcapError(f"unknown up axis {up!r} (use 'z' or 'y')")
+    if up == "x":
+        return np.stack([-xyz[..., 1], xyz[..., 0], xyz[..., 2]], axis=-1)
+    raise PerfcapError(f"unknown up axis {up!r} (use 'z', 'y' or 'x')")
 
 
 def from_y_up(xyz: np.ndarray, up: str) -> np.ndarray:
@@ -84,7 +87,9 @@ def from_y_up(xyz: np.ndarray, up: str) -> np.ndarray:
         return xyz
     if up == "z":
         return np.stack([xyz[..., 0], -xyz[..., 2], xyz[..., 1]], axis=-1)
-    raise PerfcapError(f"unknown up axis {up!r} (use 'z' or 'y')")
+    if up == "x":
+        return np.stack([xyz[..., 1], -xyz[..., 0], xyz[..., 2]], axis=-1)
+    raise PerfcapError(f"unknown up axis {up!r} (use 'z', 'y' or 'x')")
 
 
 def _unit_scale(units: str, source: str) -> float:
@@ -301,7 +306,7 @@ def _write_trc(path: Path, take: MarkerTake) -> None:
 def read_markers(path: str | os.PathLike, up: str | None = None) -> MarkerTake:
     """Read a marker take from ``.c3d``, ``.npz``, ``.csv`` or ``.trc``; returns cm, Y up.
 
-    ``up``: the file's up axis, ``'z'`` or ``'y'``; default ``'z'`` for C3D, ``'y'`` for TRC (npz/csv
+    ``up``: the file's up axis, ``'z'``, ``'y'`` or ``'x'``; default ``'z'`` for C3D, ``'y'`` for TRC (npz/csv
     are always the project's cm, Y up).
     """
     p = Path(path)
