@@ -155,13 +155,27 @@ class Stream:
         self.weights = torch.as_tensor(self.layout.weights, dtype=torch.float32)
         self.reference = self.torso_reference()
 
-    def torso_reference(self, n: int = 8192) -> TorsoReference:
-        """Torso markers in the reference joint's frame over database frames (mean layout, no scaling)."""
-        idx = np.random.default_rng(1).choice(self.frames, size=min(n, len(self.frames)), replace=False)
-        rot, pos = self.db.local_pose(idx)
-        g_rot, g_pos = fk(rot, pos, self.parents)
-        x = lbs_layout(g_rot, g_pos, self.layout)[:, self.torso]
-        return build_reference(g_rot[:, self.ref_joint], g_pos[:, self.ref_joint], x)
+    def rigid_torso(self) -> np.ndarray:
+        """``[T]`` bool: torso markers skinned to the reference joint alone."""
+        lay = self.layout
+        return np.array([(lay.weights[m] > 0).sum() == 1 and lay.joints[m, 0] == self.ref_joint for m in self.torso])
+
+    def torso_reference(self, n: int = 16384) -> TorsoReference:
+        """Torso markers in the reference joint's frame over sampled actors, configurations and frames."""
+        gen = torch.Generator().manual_seed(1)
+        idx = torch.from_numpy(np.random.default_rng(1).choice(self.frames, size=n, replace=True))
+        scale = sample_proportions(self.db.skeleton, n, gen, self.noise.proportions)
+        g_rot, g_pos = self.pose(idx, scale)
+        z = sample_marker_config(self.layout, n, gen, self.noise.config)
+        x = lbs(g_rot, g_pos, self.layout.joints, self.weights, z)[:, self.torso]
+        j = self.ref_joint
+        return build_reference(g_rot[:, j].double().numpy(), g_pos[:, j].double().numpy(), x.double().numpy(),
+                               self.rigid_torso(), scale[:, j].double().numpy())
+
+    def frame_reference(self, scale: torch.Tensor, config: torch.Tensor) -> TorsoReference:
+        """The torso reference of sampled actors: size ``scale [B]``, marker offsets ``config [B, M, K, 3]``."""
+        rigid = self.torso[self.rigid_torso()]
+        return self.reference.scaled(scale).with_offsets(config[:, rigid, 0])
 
     def pose(self, idx: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Global joint transforms ``[B, J, 3, 3]``, ``[B, J, 3]`` of database frames with scaled bones."""
@@ -183,7 +197,7 @@ class Stream:
         x, occluded = C.paper_noise(x, g, nz.paper)
         visible = ~occluded
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
-        ref = self.reference.scaled(scale[:, self.ref_joint])
+        ref = self.frame_reference(scale[:, self.ref_joint], z)
         f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
         return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": z,
                 "clean": clean, "markers": x, "visible": visible, "reference": ref,

@@ -1,24 +1,31 @@
 """The character-local reference frame: a robust rigid fit of torso markers.
 
-The network works in a frame attached to the body, found from the raw markers before any cleaning:
-``x_i ≈ R r_i + t`` for the torso markers ``x_i`` and their reference positions ``r_i`` (their mean
-position in the reference joint's frame over the training database). The fit must survive the
-noise it is meant to precede, so it first drops outliers by rigidity: the torso markers' pairwise
-distances are nearly fixed, a shifted or swapped marker breaks its distances to the others, and the
-worst violator is dropped until every remaining pair lies in the range seen over the database. Then a
-weighted Kabsch (SVD) fit on the survivors, each marker weighted by how rigidly it follows the
-reference joint over the database (pelvis markers count more than chest markers, which move with the
-spine), so the frame barely changes when some markers drop out. Batched in torch.
+The network works in a frame attached to the pelvis (the reference joint), found from the raw markers
+before any cleaning. Torso markers fall in two rigid groups: those skinned to the reference joint (the
+four pelvis markers) and the others (chest and back markers, which move with the spine). The fit:
+
+1. *Outliers by rigidity.* Pairwise torso-marker distances stay in a narrow range over the database (very
+   narrow within a group); a shifted or swapped marker breaks them. The worst violator is dropped until
+   every remaining pair is in range (:func:`drop_violators`, the same rule the solver applies to all
+   markers).
+2. *The pelvis group* with 3 or more inliers gives the frame by Kabsch (SVD) alone. Its reference
+   positions are the marker configuration's own offsets for those markers (known to the network too),
+   so the fit is exact up to marker jitter, whichever 3 of the 4 survive.
+3. With 1 or 2 pelvis inliers, the missing pelvis markers are predicted from a weighted fit of all torso
+   inliers (chest markers at their mean position) and enter the pelvis fit with a small weight: they
+   only settle what the surviving pelvis markers leave free.
+4. With none, the weighted fit of all torso inliers is the frame.
+Batched in torch over leading axes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
-TORSO_MARKERS = ("C7", "T10", "CLAV", "STRN", "LFWT", "RFWT", "LBWT", "RBWT")
+TORSO_MARKERS = ("C7", "T10", "CLAV", "STRN", "RBAC", "LFWT", "RFWT", "LBWT", "RBWT")
 REFERENCE_JOINT = "Hips"
 
 
@@ -27,43 +34,62 @@ class TorsoReference:
     """Torso markers in the reference joint's frame, as seen over a database.
 
     ``positions [T, 3]`` mean positions (cm); ``weights [T]`` fit weights (inverse spread); ``lo``, ``hi``
-    ``[T, T]`` the range of pairwise distances (cm). Any of them may carry a leading batch axis.
+    ``[T, T]`` the range of pairwise distances (cm); ``rigid [T]`` bool, markers skinned to the reference
+    joint alone. ``positions``, ``weights``, ``lo`` and ``hi`` may carry a leading batch axis.
     """
 
     positions: torch.Tensor
     weights: torch.Tensor
     lo: torch.Tensor
     hi: torch.Tensor
+    rigid: torch.Tensor
 
     def scaled(self, s: torch.Tensor | float) -> "TorsoReference":
         """The reference of an actor ``s`` times the size (``s``: a float or ``[B]``)."""
         s = torch.as_tensor(s, dtype=self.positions.dtype)
         s3 = s[..., None, None] if s.ndim else s
-        return TorsoReference(self.positions * s3, self.weights.expand(s.shape + self.weights.shape[-1:]),
-                              self.lo * s3, self.hi * s3)
+        return replace(self, positions=self.positions * s3, weights=self.weights.expand(s.shape + self.weights.shape[-1:]),
+                       lo=self.lo * s3, hi=self.hi * s3)
+
+    def with_offsets(self, rigid_offsets: torch.Tensor, tol_cm: float = 1.5) -> "TorsoReference":
+        """Reference positions of the rigid markers set to their known offsets ``[..., R, 3]`` (cm) in the
+        reference joint's frame (the marker configuration), so the pelvis fit is exact; their pairwise
+        distance ranges shrink to the known distances ``± tol_cm``."""
+        batch = rigid_offsets.shape[:-2]
+        pos = self.positions.expand(batch + self.positions.shape[-2:]).clone()
+        pos[..., self.rigid, :] = rigid_offsets.to(pos.dtype)
+        d = torch.cdist(pos, pos)
+        both = self.rigid[:, None] & self.rigid[None, :]
+        lo = torch.where(both, d - tol_cm, self.lo.expand(batch + self.lo.shape[-2:]))
+        hi = torch.where(both, d + tol_cm, self.hi.expand(batch + self.hi.shape[-2:]))
+        return replace(self, positions=pos, lo=lo, hi=hi)
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k).numpy() for k in ("positions", "weights", "lo", "hi")}
+        return {k: getattr(self, k).numpy() for k in ("positions", "weights", "lo", "hi", "rigid")}
 
     @staticmethod
     def from_dict(d: dict) -> "TorsoReference":
-        return TorsoReference(*(torch.as_tensor(np.asarray(d[k]), dtype=torch.float32)
-                                for k in ("positions", "weights", "lo", "hi")))
+        t = {k: torch.as_tensor(np.asarray(d[k])) for k in ("positions", "weights", "lo", "hi", "rigid")}
+        return TorsoReference(t["positions"].float(), t["weights"].float(), t["lo"].float(), t["hi"].float(),
+                              t["rigid"].bool())
 
 
-def build_reference(joint_rot: np.ndarray, joint_pos: np.ndarray, markers: np.ndarray, floor_cm: float = 1.0,
-                    margin_cm: float = 3.0) -> TorsoReference:
-    """Reference from database frames: reference joint ``joint_rot [F, 3, 3]``, ``joint_pos [F, 3]`` and
-    clean torso markers ``[F, T, 3]`` (cm). Weights ``1 / (spread^2 + floor^2)``, normalized to mean 1;
-    distance range from the 0.1 and 99.9 percentiles, widened by ``margin_cm``."""
-    local = np.einsum("fji,ftj->fti", joint_rot, markers - joint_pos[:, None])
+def build_reference(joint_rot: np.ndarray, joint_pos: np.ndarray, markers: np.ndarray, rigid: np.ndarray,
+                    scale: np.ndarray | None = None, floor_cm: float = 1.0, margin_cm: float = 2.0) -> TorsoReference:
+    """Reference from database samples: reference joint ``joint_rot [F, 3, 3]``, ``joint_pos [F, 3]``,
+    clean torso markers ``[F, T, 3]`` (cm) of sampled actors of size ``scale [F]`` (normalized out).
+    Weights ``1 / (spread^2 + floor^2)``, normalized to mean 1; distance ranges from the 0.05 and 99.95
+    percentiles, widened by ``margin_cm``."""
+    s = np.ones(len(markers)) if scale is None else np.asarray(scale)
+    local = np.einsum("fji,ftj->fti", joint_rot, markers - joint_pos[:, None]) / s[:, None, None]
     mean = local.mean(0)
     spread2 = ((local - mean) ** 2).sum(-1).mean(0)
     w = 1.0 / (spread2 + floor_cm ** 2)
-    d = np.linalg.norm(markers[:, :, None] - markers[:, None], axis=-1)
-    lo = np.percentile(d, 0.1, axis=0) - margin_cm
-    hi = np.percentile(d, 99.9, axis=0) + margin_cm
-    return TorsoReference(*(torch.as_tensor(a, dtype=torch.float32) for a in (mean, w / w.mean(), lo, hi)))
+    d = np.linalg.norm(markers[:, :, None] - markers[:, None], axis=-1) / s[:, None, None]
+    lo = np.percentile(d, 0.05, axis=0) - margin_cm
+    hi = np.percentile(d, 99.95, axis=0) + margin_cm
+    f32 = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return TorsoReference(f32(mean), f32(w / w.mean()), f32(lo), f32(hi), torch.as_tensor(np.asarray(rigid), dtype=torch.bool))
 
 
 def drop_violators(markers: torch.Tensor, visible: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
@@ -113,23 +139,37 @@ def kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) ->
 
 
 def fit_frame(markers: torch.Tensor, visible: torch.Tensor, ref: TorsoReference, robust: bool = True,
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              predicted_weight: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Local frame from torso markers ``[B, T, 3]`` (cm) and ``visible [B, T]`` against ``ref``.
 
-    Returns ``R [B, 3, 3]``, ``t [B, 3]`` (frame to world) and ``ok [B]`` (at least 3 inliers; where not,
-    ``R`` is the identity and ``t`` the mean of the visible markers, and callers should fall back to a
-    neighbouring frame).
+    Returns ``R [B, 3, 3]``, ``t [B, 3]`` (frame to world) and ``quality [B]`` int: 2 where 3 or more
+    pelvis markers fixed the frame exactly, 1 where it leaned on the other torso markers, 0 where fewer
+    than 3 torso markers survived (``R`` is then the identity and ``t`` the mean of the visible markers;
+    callers should take a neighbouring frame).
     """
+    dt = markers.dtype
     inl = drop_violators(markers, visible, ref.lo, ref.hi) if robust else visible
+    rigid = ref.rigid.expand_as(inl)
+    inl_r = inl & rigid
+    n_r = inl_r.sum(-1)
     ok = inl.sum(-1) >= 3
-    w = inl.to(markers.dtype) * ref.weights + (~ok)[:, None].to(markers.dtype) * 1e-6  # finite SVD on failures
-    rot, t = kabsch(ref.positions, markers, w)
-    eye = torch.eye(3, dtype=markers.dtype).expand_as(rot)
-    vis_w = visible.to(markers.dtype)
+    eps = 1e-6  # keeps every SVD finite where a stage has too few points; those rows are not used
+    rot_all, t_all = kabsch(ref.positions, markers, inl.to(dt) * ref.weights + eps)
+    pred = to_world(rot_all, t_all, ref.positions.expand_as(markers))
+    target = torch.where(inl_r[..., None], markers, pred)
+    w_pred = torch.where(n_r[:, None] >= 3, 0.0, predicted_weight)  # predictions only where the pelvis can't
+    w = torch.where(inl_r, torch.ones_like(w_pred, dtype=dt), rigid.to(dt) * w_pred) + eps
+    rot_r, t_r = kabsch(ref.positions, target, w)
+    use_r = (n_r >= 1)[:, None]
+    rot = torch.where(use_r[..., None], rot_r, rot_all)
+    t = torch.where(use_r, t_r, t_all)
+    eye = torch.eye(3, dtype=dt).expand_as(rot)
+    vis_w = visible.to(dt)
     mean_vis = (vis_w[..., None] * markers).sum(-2) / vis_w.sum(-1, keepdim=True).clamp_min(1)
     rot = torch.where(ok[:, None, None], rot, eye)
     t = torch.where(ok[:, None], t, mean_vis)
-    return rot, t, ok
+    quality = torch.where(n_r >= 3, 2, torch.where(ok, 1, 0))
+    return rot, t, quality
 
 
 def to_local(rot: torch.Tensor, t: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

@@ -97,16 +97,38 @@ def torso_scale(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarra
     return float(ratio.median()) if ratio.numel() else 1.0
 
 
-def local_frames(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: TorsoReference
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-frame local frame ``R [F, 3, 3]``, ``t [F, 3]``; frames where the fit fails take the nearest good one."""
-    rot, t, ok = fit_frame(positions[:, torso], inliers[:, torso], reference)
-    if not bool(ok.any()):
+def local_frames(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: TorsoReference,
+                 max_gap: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-frame local frame ``R [F, 3, 3]``, ``t [F, 3]`` of consecutive frames.
+
+    Frames the pelvis markers could not fix exactly are interpolated between the nearest exact frames
+    when those are at most ``max_gap`` frames apart (short occlusions), else keep their fallback fit;
+    frames with no fit at all take the nearest fitted frame.
+    """
+    rot, t, quality = fit_frame(positions[:, torso], inliers[:, torso], reference)
+    if not bool((quality > 0).any()):
         raise PerfcapError("too few torso markers to solve: no frame has 3 consistent torso markers "
                            f"({', '.join(TORSO_MARKERS)})")
-    good = torch.nonzero(ok)[:, 0]
-    nearest = good[torch.searchsorted(good, torch.arange(len(ok))).clamp_max(len(good) - 1)]
-    return rot[nearest], t[nearest]
+    f = len(quality)
+    frames = torch.arange(f)
+    good = torch.nonzero(quality > 0)[:, 0]
+    nearest = good[torch.searchsorted(good, frames).clamp_max(len(good) - 1)]
+    rot, t = rot[nearest].clone(), t[nearest].clone()
+    exact = torch.nonzero(quality == 2)[:, 0]
+    if max_gap > 0 and len(exact) >= 2:
+        nxt = torch.searchsorted(exact, frames).clamp(1, len(exact) - 1)
+        a, b = exact[nxt - 1], exact[nxt]
+        fill = (quality < 2) & (a < frames) & (frames < b) & (b - a <= max_gap + 1)
+        if bool(fill.any()):
+            i, a, b = frames[fill], a[fill], b[fill]
+            w = ((i - a).float() / (b - a).float())[:, None]
+            qa = torch.as_tensor(R.mat_to_quat(rot[a].double().numpy()))
+            qb = torch.as_tensor(R.mat_to_quat(rot[b].double().numpy()))
+            qb = torch.where((qa * qb).sum(-1, keepdim=True) < 0, -qb, qb)
+            q = (1 - w.double()) * qa + w.double() * qb
+            rot[i] = torch.as_tensor(R.quat_to_mat(q.numpy()), dtype=rot.dtype)
+            t[i] = (1 - w) * t[a] + w * t[b]
+    return rot, t
 
 
 def run_network(solver: LoadedSolver, local_markers: torch.Tensor, inliers: torch.Tensor, config: torch.Tensor,
@@ -137,57 +159,52 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                                                 np.arctan2(s, c)))
 
 
-def fit_skeleton(template: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_joint: int
-                 ) -> tuple[Skeleton, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Fixed bone lengths from the solved joints, then IK so each bone points at its solved child.
-
-    ``global_rot [F, J, 3, 3]``, ``global_pos [F, J, 3]`` (all skeleton joints). Bone lengths are the
-    median over the take of the solved parent-child distances, along the template's bone directions.
-    Each single-child joint's rotation is turned by the smallest rotation that points its bone at the
-    solved child position. Returns (skeleton, local_rot, root_pos, global_rot, global_pos).
-    """
-    parents = template.parents
-    n = template.num_joints
+def actor_skeleton(template: Skeleton, global_pos: np.ndarray, root_joint: int) -> Skeleton:
+    """The template with each bone's length set to the median solved parent-child distance
+    (``global_pos [F, J, 3]`` cm over all skeleton joints), along the template's bone directions."""
     offsets = template.offsets.copy()
-    for j in range(n):
-        p = parents[j]
+    for j, p in enumerate(template.parents):
         if p < 0 or j == root_joint:
             continue
         length = float(np.median(np.linalg.norm(global_pos[:, j] - global_pos[:, p], axis=-1)))
-        d = template.offsets[j]
-        norm = np.linalg.norm(d)
-        offsets[j] = d / norm * length if norm > 1e-6 else d
-    skel = Skeleton(list(template.names), parents.copy(), offsets, dict(template.end_sites))
+        norm = np.linalg.norm(template.offsets[j])
+        if norm > 1e-6:
+            offsets[j] = template.offsets[j] / norm * length
+    return Skeleton(list(template.names), template.parents.copy(), offsets, dict(template.end_sites))
+
+
+def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_joint: int
+       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Local rotations for a skeleton of fixed bone lengths that follows solved joints.
+
+    Each single-child joint is turned by the smallest rotation that points its bone at the solved child
+    position; every other rotation is the solved one. ``global_rot [F, J, 3, 3]``, ``global_pos [F, J, 3]``.
+    Returns (local_rot, root_pos [F, 3], global_rot, global_pos) of the fixed-length skeleton.
+    """
+    parents, offsets, n = skel.parents, skel.offsets, skel.num_joints
     g_rot = global_rot.copy()
-    children = [skel.children(j) for j in range(n)]
-    f = global_rot.shape[0]
     g_pos = np.zeros_like(global_pos)
+    children = [skel.children(j) for j in range(n)]
     for j in range(n):
         p = parents[j]
-        if p < 0:
+        if p < 0 or j == root_joint:
             g_pos[:, j] = global_pos[:, j] if j == root_joint else 0.0
-            continue
-        if j == root_joint:
-            g_pos[:, j] = global_pos[:, j]
             continue
         if len(children[p]) == 1 and p != root_joint and np.linalg.norm(offsets[j]) > 1e-6:
             cur = np.einsum("fab,b->fa", g_rot[:, p], offsets[j])
-            want = global_pos[:, j] - g_pos[:, p]
-            turn = _align(cur, want)
-            g_rot[:, p] = turn @ g_rot[:, p]
-            # keep the parent's descendants' solved orientation: only the parent turns
+            g_rot[:, p] = _align(cur, global_pos[:, j] - g_pos[:, p]) @ g_rot[:, p]
         g_pos[:, j] = np.einsum("fab,b->fa", g_rot[:, p], offsets[j]) + g_pos[:, p]
     local = g_rot.copy()
     for j in range(n):
-        p = parents[j]
-        if p >= 0:
-            local[:, j] = np.swapaxes(g_rot[:, p], -1, -2) @ g_rot[:, j]
-    root_pos = g_pos[:, root_joint] if parents[root_joint] < 0 else \
-        np.einsum("fba,fb->fa", g_rot[:, parents[root_joint]], g_pos[:, root_joint] - g_pos[:, parents[root_joint]])
-    lp = np.broadcast_to(offsets, (f, n, 3)).copy()
+        if parents[j] >= 0:
+            local[:, j] = np.swapaxes(g_rot[:, parents[j]], -1, -2) @ g_rot[:, j]
+    pr = parents[root_joint]
+    root_pos = g_pos[:, root_joint] if pr < 0 else \
+        np.einsum("fba,fb->fa", g_rot[:, pr], g_pos[:, root_joint] - g_pos[:, pr])
+    lp = np.broadcast_to(offsets, g_pos.shape).copy()
     lp[:, root_joint] = root_pos
     g_rot2, g_pos2 = fk(local, lp, parents)
-    return skel, local, root_pos, g_rot2, g_pos2
+    return local, root_pos, g_rot2, g_pos2
 
 
 def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndarray, positions: np.ndarray,
@@ -205,100 +222,180 @@ def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndar
         j = layout.joints[m, 0]
         v = inliers[:, m]
         loc = np.einsum("fba,fb->fa", global_rot[v, j], positions[v, m] - global_pos[v, j])
-        est = np.median(loc, axis=0)
-        delta = (1 - shrink) * (est - layout.offsets[m, 0])
+        delta = (1 - shrink) * (np.median(loc, axis=0) - layout.offsets[m, 0])
         norm = np.linalg.norm(delta)
         cfg[m, 0] = layout.offsets[m, 0] + delta * min(1.0, max_cm / max(norm, 1e-9))
     return cfg
 
 
-def _pass(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, f_rot, f_t, config: np.ndarray,
-          bf16: bool) -> tuple[np.ndarray, np.ndarray]:
+@dataclass
+class TakePlan:
+    """What a take's solve fixes once for all frames: actor size, marker configuration, bone lengths."""
+
+    reference: TorsoReference
+    config: np.ndarray  # [M, K, 3] cm
+    skeleton: Skeleton
+
+
+def _raw_solve(solver: LoadedSolver, x: torch.Tensor, visible: torch.Tensor, reference: TorsoReference,
+               config: np.ndarray, bf16: bool, max_gap: int = 0) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+    """Outlier removal, local frames and the network on frames ``x [F, M, 3]``: world transforms of all
+    skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered) and the inliers ``[F, M]``."""
+    torso = solver.layout.indices(list(TORSO_MARKERS))
+    inl = remove_outliers(x, visible, solver.dist_lo, solver.dist_hi)
+    rigid = torso[reference.rigid.numpy()]
+    ref = reference.with_offsets(torch.as_tensor(config[rigid, 0], dtype=torch.float32))
+    f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
     cfg_t = torch.as_tensor(solver.layout.weights[..., None] * config, dtype=torch.float32)
-    local = (x - f_t[:, None]) @ f_rot
-    rot_l, pos_l = run_network(solver, local, inl, cfg_t, bf16=bf16)
-    g_rot = (f_rot[:, None] @ rot_l).numpy().astype(np.float64)
-    g_pos = to_world(f_rot, f_t, pos_l).numpy().astype(np.float64)
-    return g_rot, g_pos
+    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, bf16=bf16)
+    n = solver.skeleton.num_joints
+    g_rot = np.broadcast_to(np.eye(3), (x.shape[0], n, 3, 3)).copy()
+    g_pos = np.zeros((x.shape[0], n, 3))
+    g_rot[:, solver.joints] = (f_rot[:, None] @ rot_l).numpy()
+    g_pos[:, solver.joints] = to_world(f_rot, f_t, pos_l).numpy()
+    return g_rot, g_pos, inl
 
 
-def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
-                  config: np.ndarray | None = None, calibrate: bool | None = None, smooth_s: float = 0.1,
-                  bf16: bool = True, chunk_frames: int = 20000, progress: bool = False) -> Solution:
-    """Solve a take. ``positions [F, M, 3]`` cm, Y up, in the layout's marker order; ``missing [F, M]``.
+def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
+              calibrate: bool, bf16: bool = True, sample: int = 20000) -> TakePlan:
+    """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
+    frames spread over the take, so a long take needs one pass of this and one streaming pass."""
+    f = positions.shape[0]
+    idx = np.unique(np.linspace(0, f - 1, min(f, sample)).astype(np.int64))
+    x = torch.as_tensor(positions[idx], dtype=torch.float32)
+    vis = torch.as_tensor(~missing[idx])
+    torso = solver.layout.indices(list(TORSO_MARKERS))
+    inl = remove_outliers(x, vis, solver.dist_lo, solver.dist_hi)
+    reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
+    cfg = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
+    g_rot, g_pos, inl = _raw_solve(solver, x, vis, reference, cfg, bf16)
+    if calibrate:
+        cfg = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy())
+        g_rot, g_pos, _ = _raw_solve(solver, x, vis, reference, cfg, bf16)
+    return TakePlan(reference, cfg, actor_skeleton(solver.skeleton, g_pos, solver.root_joint))
 
-    ``config`` ``[M, K, 3]``: known marker offsets (default: the layout's mean, then calibrated on the
-    take unless ``calibrate=False``). Long takes go through in chunks of ``chunk_frames``.
-    """
-    positions = np.asarray(positions, dtype=np.float64)
+
+@dataclass
+class SolvedChunk:
+    start: int  # first frame of the chunk in the take
+    local_rot: np.ndarray  # [n, J, 3, 3]
+    root_pos: np.ndarray  # [n, 3] cm
+    global_rot: np.ndarray  # [n, J, 3, 3]
+    global_pos: np.ndarray  # [n, J, 3] cm
+    inliers: np.ndarray  # [n, M] bool
+
+
+def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
+                 smooth_s: float = 0.1, bf16: bool = True, chunk_frames: int = 8192, progress: bool = False,
+                 max_gap_s: float = 0.1):
+    """Yield :class:`SolvedChunk` over the take. Each chunk is solved with ``window`` frames of context on
+    both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length."""
+    from tqdm import tqdm
+
+    f = positions.shape[0]
+    window = max(5, int(round(smooth_s * rate_hz)) | 1)
+    pad = window
+    bar = tqdm(total=f, desc="solve", unit="frame", disable=not progress, dynamic_ncols=True)
+    for s in range(0, f, chunk_frames):
+        e = min(f, s + chunk_frames)
+        lo, hi = max(0, s - pad), min(f, e + pad)
+        x = torch.as_tensor(positions[lo:hi], dtype=torch.float32)
+        vis = torch.as_tensor(~missing[lo:hi])
+        g_rot, g_pos, inl = _raw_solve(solver, x, vis, plan.reference, plan.config, bf16,
+                                       max_gap=int(round(max_gap_s * rate_hz)))
+        g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
+        g_pos = savgol(g_pos, window, 2)
+        keep = slice(s - lo, s - lo + (e - s))
+        local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
+        bar.update(e - s)
+        yield SolvedChunk(s, local, root_pos, gr, gp, inl[keep].numpy())
+    bar.close()
+
+
+def _check_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    positions = np.asarray(positions)
     f, m = positions.shape[:2]
     if m != solver.layout.num_markers:
         raise PerfcapError(f"take has {m} markers, the model's layout has {solver.layout.num_markers}")
     if f == 0:
         raise PerfcapError("take has no frames")
     missing = np.asarray(missing, dtype=bool) | ~np.isfinite(positions).all(-1)
-    positions = np.where(missing[..., None], 0.0, positions)
+    positions = np.where(missing[..., None], 0.0, positions).astype(np.float32)
     vis_count = (~missing).sum(1)
     if vis_count.max() < 4:
         raise PerfcapError(f"too few markers to solve: at most {vis_count.max()} visible in any frame")
-    if calibrate is None:
-        calibrate = config is None
-    layout, skel = solver.layout, solver.skeleton
-    torso = layout.indices(list(TORSO_MARKERS))
-    x_all = torch.as_tensor(positions, dtype=torch.float32)
-    inl_all = remove_outliers(x_all, torch.as_tensor(~missing), solver.dist_lo, solver.dist_hi)
-    scale = torso_scale(x_all, inl_all, torso, solver.reference)
-    reference = solver.reference.scaled(scale)
-    config = layout.offsets if config is None else np.asarray(config, dtype=np.float64)
+    return positions, missing
 
-    from tqdm import tqdm
 
-    g_rot = np.zeros((f, len(solver.joints), 3, 3))
-    g_pos = np.zeros((f, len(solver.joints), 3))
-    starts = range(0, f, chunk_frames)
-    for s in tqdm(starts, desc="solve", unit="chunk", disable=not progress or len(starts) == 1):
-        sl = slice(s, min(f, s + chunk_frames))
-        f_rot, f_t = local_frames(x_all[sl], inl_all[sl], torso, reference)
-        g_rot[sl], g_pos[sl] = _pass(solver, x_all[sl], inl_all[sl], f_rot, f_t, config, bf16)
-    all_rot = np.broadcast_to(np.eye(3), (f, skel.num_joints, 3, 3)).copy()
-    all_pos = np.zeros((f, skel.num_joints, 3))
+def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
+                  config: np.ndarray | None = None, calibrate: bool | None = None, smooth_s: float = 0.1,
+                  bf16: bool = True, progress: bool = False) -> Solution:
+    """Solve a take. ``positions [F, M, 3]`` cm, Y up, in the layout's marker order; ``missing [F, M]``.
 
-    def assemble(gr, gp):
-        all_rot[:, solver.joints], all_pos[:, solver.joints] = gr, gp
-        return all_rot.copy(), all_pos.copy()
+    ``config`` ``[M, K, 3]``: known marker offsets (default: the layout's mean, then calibrated on the
+    take unless ``calibrate=False``).
+    """
+    positions, missing = _check_take(solver, positions, missing)
+    plan = plan_take(solver, positions, missing, config, config is None if calibrate is None else calibrate, bf16)
+    chunks = list(solve_chunks(solver, positions, missing, rate_hz, plan, smooth_s, bf16, progress=progress))
+    cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
+    return Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
+                    rate_hz, cat("inliers"))
 
-    if calibrate:
-        gr, gp = assemble(g_rot, g_pos)
-        cal = calibrate_config(layout, gr, gp, positions, inl_all.numpy())
-        for s in starts:
-            sl = slice(s, min(f, s + chunk_frames))
-            f_rot, f_t = local_frames(x_all[sl], inl_all[sl], torso, reference)
-            g_rot[sl], g_pos[sl] = _pass(solver, x_all[sl], inl_all[sl], f_rot, f_t, cal, bf16)
-    window = max(5, int(round(smooth_s * rate_hz)) | 1)
-    g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
-    g_pos = savgol(g_pos, window, 2)
-    gr, gp = assemble(g_rot, g_pos)
-    actor, local, root_pos, gr2, gp2 = fit_skeleton(skel, gr, gp, solver.root_joint)
-    return Solution(actor, gr2, gp2, local, root_pos, rate_hz, inl_all.numpy())
+
+def bvh_layout(skel: Skeleton, root_joint: int) -> list[list[str]]:
+    """Channels of a solved BVH: position and rotation on the root joints, rotation only elsewhere (Z X Y,
+    the Bandai source's order)."""
+    return [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"]
+            if j == root_joint or skel.parents[j] < 0 else ["Zrotation", "Xrotation", "Yrotation"]
+            for j in range(skel.num_joints)]
 
 
 def solution_to_bvh(sol: Solution, root_joint: int) -> Bvh:
-    """A BVH of the solution: the root joint with position and rotation channels, others rotation only
-    (Z X Y order, as the Bandai source), at the take's frame rate."""
-    names = sol.skeleton.names
-    chans = []
-    for j in range(len(names)):
-        if j == root_joint or sol.skeleton.parents[j] < 0:
-            chans.append(["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"])
-        else:
-            chans.append(["Zrotation", "Xrotation", "Yrotation"])
-    skel = Skeleton(list(names), sol.skeleton.parents.copy(), sol.skeleton.offsets.copy(), dict(sol.skeleton.end_sites))
+    """A BVH of a solution at the take's frame rate."""
+    skel = Skeleton(list(sol.skeleton.names), sol.skeleton.parents.copy(), sol.skeleton.offsets.copy(),
+                    dict(sol.skeleton.end_sites))
     skel.offsets[root_joint] = sol.root_pos[0]
+    chans = bvh_layout(skel, root_joint)
     bvh = Bvh(skel, chans, np.zeros((sol.global_rot.shape[0], sum(len(c) for c in chans))), 1.0 / sol.rate_hz)
     lp = np.broadcast_to(skel.offsets, sol.global_pos.shape).copy()
     lp[:, root_joint] = sol.root_pos
     bvh.motion = pose_to_channels(bvh, sol.local_rot, lp)
     return bvh
+
+
+def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
+                      out: str | os.PathLike, inputs: tuple = (), calibrate: bool = True, bf16: bool = True,
+                      progress: bool = False) -> float:
+    """Solve a take straight into a BVH file, chunk by chunk (bounded memory for hour-long takes).
+    Written atomically. Returns the fraction of marker samples the solve used."""
+    from perfcap.anim.bvh import format_bvh
+    from perfcap.anim.io import atomic_path
+
+    positions, missing = _check_take(solver, positions, missing)
+    plan = plan_take(solver, positions, missing, None, calibrate, bf16)
+    f = positions.shape[0]
+    skel = Skeleton(list(plan.skeleton.names), plan.skeleton.parents.copy(), plan.skeleton.offsets.copy(),
+                    dict(plan.skeleton.end_sites))
+    chans = bvh_layout(skel, solver.root_joint)
+    used = 0
+    out = Path(out)
+    with atomic_path(out, inputs) as tmp, open(tmp, "w") as fh:
+        header_done = False
+        for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress):
+            lp = np.broadcast_to(skel.offsets, c.global_pos.shape).copy()
+            lp[:, solver.root_joint] = c.root_pos
+            part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
+            part.motion = pose_to_channels(part, c.local_rot, lp)
+            if not header_done:
+                skel.offsets[solver.root_joint] = c.root_pos[0]
+                head = format_bvh(Bvh(skel, chans, part.motion[:0], 1.0 / rate_hz))
+                fh.write(head.replace("Frames: 0", f"Frames: {f}"))
+                header_done = True
+            fmt = " ".join(["%.6f"] * part.motion.shape[1])
+            fh.write("\n".join(fmt % tuple(row) for row in part.motion) + "\n")
+            used += int(c.inliers.sum())
+    return used / positions[..., 0].size
 
 
 # ---------------------------------------------------------------- CLI
@@ -327,9 +424,8 @@ def run(args: argparse.Namespace) -> int:
                                f"{solver.model.cfg.num_markers}")
     take = read_markers(args.take, up=args.up)
     positions, missing = map_to_layout(take, solver.layout)
-    sol = solve_markers(solver, positions, missing, take.rate_hz, calibrate=not args.no_calibrate,
-                        bf16=not args.fp32, progress=True)
-    write_bvh(args.output, solution_to_bvh(sol, solver.root_joint), inputs=(args.take,))
-    used = sol.inliers.mean() * 100
-    print(f"wrote {args.output}: {positions.shape[0]} frames at {take.rate_hz:g} Hz, {used:.1f} % of marker samples used")
+    used = solve_to_bvh_file(solver, positions, missing, take.rate_hz, args.output, inputs=(args.take,),
+                             calibrate=not args.no_calibrate, bf16=not args.fp32, progress=True)
+    print(f"wrote {args.output}: {positions.shape[0]} frames at {take.rate_hz:g} Hz, "
+          f"{used * 100:.1f} % of marker samples used")
     return 0
