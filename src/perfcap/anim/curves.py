@@ -73,7 +73,7 @@ def to_csv(c: Curves, delimiter: str = ",", decimals: int = 4) -> str:
     w = csv.writer(buf, delimiter=delimiter, lineterminator="\n")
     w.writerow(["time"] + list(c.names))
     for k, row in enumerate(c.values):
-        w.writerow([f"{k / c.fps:.4f}"] + [f"{x:.{decimals}f}" for x in row])
+        w.writerow([f"{k / c.fps:.6f}"] + [f"{x:.{decimals}f}" for x in row])
     return buf.getvalue()
 
 
@@ -111,5 +111,5 @@ def read(path: str | os.PathLike) -> Curves:
         data = np.array([[float(x) for x in r] for r in rows[1:] if r], float).reshape(-1, len(rows[0]))
     except ValueError as e:
         raise PerfcapError(f"{p}: bad number in curves table ({e})") from None
-    fps = 1.0 / (data[1, 0] - data[0, 0]) if len(data) > 1 else 30.0
-    return Curves(rows[0][1:], data[:, 1:], round(fps, 6))
+    fps = (len(data) - 1) / (data[-1, 0] - data[0, 0]) if len(data) > 1 and data[-1, 0] > data[0, 0] else 30.0
+    return Curves(rows[0][1:], data[:, 1:], round(fps, 4))

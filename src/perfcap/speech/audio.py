@@ -40,19 +40,30 @@ def _check_wav_truncated(p: Path) -> None:
             f.seek(pos)
 
 
-def _resample_blocks(blocks, sr_in: int) -> np.ndarray:
+def _resample_blocks(blocks, sr_in: int, n_in: int) -> np.ndarray:
+    """Downmix and resample blocks into one preallocated 16 kHz array (no second full-length copy)."""
     import soxr
 
-    out = []
+    cap = int(n_in * SR / sr_in) + 4096
+    out = np.empty(cap, np.float32)
+    pos = 0
     rs = soxr.ResampleStream(sr_in, SR, 1, dtype="float32", quality="HQ") if sr_in != SR else None
+
+    def put(y: np.ndarray) -> None:
+        nonlocal out, pos
+        if pos + len(y) > len(out):
+            out = np.concatenate([out[:pos], np.empty(len(y) + 4096, np.float32)])
+        out[pos:pos + len(y)] = y
+        pos += len(y)
+
     for b in blocks:
         b = np.asarray(b, dtype=np.float32)
         if b.ndim == 2:
             b = b.mean(axis=1)
-        out.append(rs.resample_chunk(b) if rs is not None else b)
+        put(rs.resample_chunk(b) if rs is not None else b)
     if rs is not None:
-        out.append(rs.resample_chunk(np.zeros(0, np.float32), last=True))
-    return np.concatenate(out) if out else np.zeros(0, np.float32)
+        put(rs.resample_chunk(np.zeros(0, np.float32), last=True))
+    return out[:pos]
 
 
 def load(path: str | os.PathLike) -> np.ndarray:
@@ -74,7 +85,7 @@ def load(path: str | os.PathLike) -> np.ndarray:
     try:
         with sf.SoundFile(str(p)) as f:
             sr = f.samplerate
-            x = _resample_blocks(f.blocks(BLOCK, dtype="float32", always_2d=True), sr)
+            x = _resample_blocks(f.blocks(BLOCK, dtype="float32", always_2d=True), sr, f.frames)
     except (RuntimeError, sf.LibsndfileError) as e:
         x = _load_av(p, e)
     if len(x) == 0:

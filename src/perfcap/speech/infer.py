@@ -82,14 +82,23 @@ def predict(feats: np.ndarray, model: UNet1D, chunk_frames: int = 6000, margin: 
     return out
 
 
-def frame_db(audio: np.ndarray, n_frames: int, win: int = 400) -> np.ndarray:
-    """RMS level in dBFS of each 100 Hz frame ``[n_frames]`` (window ``win`` samples, centred)."""
-    a = np.asarray(audio, np.float64)
-    c = np.concatenate([[0.0], np.cumsum(a * a)])
-    centres = np.arange(n_frames) * HOP
-    lo = np.clip(centres - win // 2, 0, len(a))
-    hi = np.clip(centres + win // 2, 0, len(a))
-    e = (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
+def frame_db(audio: np.ndarray, n_frames: int) -> np.ndarray:
+    """RMS level in dBFS of each 100 Hz frame ``[n_frames]``: the 20 ms around the frame centre ``k * 10 ms``.
+
+    Computed per 160-sample block, so memory stays at one float per block.
+    """
+    a = np.asarray(audio)
+    nb = (len(a) + HOP - 1) // HOP
+    blocks = np.zeros(nb + 1, np.float64)
+    step = HOP * 4096
+    for s0 in range(0, len(a), step):
+        seg = a[s0:s0 + step].astype(np.float32)
+        pad = (-len(seg)) % HOP
+        if pad:
+            seg = np.concatenate([seg, np.zeros(pad, np.float32)])
+        blocks[s0 // HOP:s0 // HOP + len(seg) // HOP] = (seg.reshape(-1, HOP) ** 2).sum(1)
+    k = np.arange(n_frames)
+    e = (blocks[np.clip(k - 1, 0, nb)] * (k > 0) + blocks[np.clip(k, 0, nb)]) / (2 * HOP)
     return 10 * np.log10(e + 1e-12)
 
 

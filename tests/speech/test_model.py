@@ -1,0 +1,51 @@
+"""The shipped model: size, loading, chunked = whole inference, and real behaviour on held-out voices."""
+
+import numpy as np
+import torch
+
+from perfcap.speech import audio, infer, phonemes, rules
+from perfcap.speech.controls import INDEX, lip_aperture
+from perfcap.speech.model import UNet1D, UNetConfig
+from perfcap.speech.train import pearson
+
+
+def test_shipped_model_small_and_loads():
+    assert infer.DEFAULT_MODEL.is_file()
+    assert infer.DEFAULT_MODEL.stat().st_size < 50 * 2 ** 20
+    m = infer.get_model()
+    assert isinstance(m, UNet1D) and not m.training
+
+
+def test_chunked_prediction_equals_whole():
+    torch.manual_seed(0)
+    m = UNet1D(UNetConfig(widths=(16, 24, 32, 40)))
+    m.eval()
+    f = np.random.default_rng(0).standard_normal((3000, 39)).astype(np.float32)
+    whole = infer.predict(f, m, chunk_frames=10 ** 6)
+    chunked = infer.predict(f, m, chunk_frames=640, margin=256)
+    assert np.abs(whole - chunked).max() < 1e-4
+
+
+def _heldout(text, voice):
+    a, sr, ph = phonemes.espeak_synth(text, voice, rate=160)
+    a = audio.resample(a, sr)
+    ref = rules.curves_from_phones(ph, 100.0, (len(a) // 160 + 1) / 100.0)
+    pred = infer.predict(infer.features_streamed(a), infer.get_model())
+    return pred, ref
+
+
+def test_jaw_follows_rules_on_heldout_voices():
+    # voices whose variant is never used in training (f4, m3)
+    for text, voice, r_min in (("Every morning the old man walked his dog along the river bank.", "en-us+f4", 0.75),
+                               ("El perro de mi vecino ladra todas las noches.", "es+f4", 0.6),
+                               ("O menino comeu o bolo todo antes do jantar.", "pt-br+m3", 0.6)):
+        pred, ref = _heldout(text, voice)
+        r = pearson(pred[:, INDEX["jawOpen"]], ref[:, INDEX["jawOpen"]])
+        assert r > r_min, (voice, r)
+        assert np.abs(pred - ref).mean() < 0.12
+
+
+def test_silence_gives_closed_still_mouth():
+    c = infer.animate(np.zeros(16000 * 2, np.float32), fps=30)
+    assert c.values.shape[0] == 60
+    assert lip_aperture(c.values).max() < 0.02 and np.abs(np.diff(c.values, axis=0)).max() < 1e-3
