@@ -152,10 +152,14 @@ def dtw(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return np.array(path[::-1]), float(D[-1, -1])
 
 
-def align_dtw(audio: np.ndarray, text: str, voice: str, max_cost: float = 1.12) -> list[ph.Phone]:
+def align_dtw(audio: np.ndarray, text: str, voice: str, max_cost: float = 1.25,
+              max_ratio: float = 0.92) -> list[ph.Phone]:
     """Align ``text`` (any espeak-ng language) to 16 kHz ``audio`` by DTW against espeak-ng's rendering.
 
-    ``max_cost``: mean per-frame distance of the warping path above which the transcript is rejected.
+    Mismatch test: the path cost is compared with the cost of warping the time-reversed rendering (same
+    sounds, wrong order). A matching transcript costs clearly less (ratio 0.2..0.85 measured on espeak-ng and
+    MBROLA voices); a wrong one costs the same (ratio about 1.0). Rejected when the ratio exceeds
+    ``max_ratio`` or the mean per-frame distance exceeds ``max_cost``.
     """
     tts, sr, tph = ph.espeak_synth(text, voice, rate=160)
     tts = audio_mod.resample(tts, sr, SR)
@@ -168,8 +172,11 @@ def align_dtw(audio: np.ndarray, text: str, voice: str, max_cost: float = 1.12) 
         raise PerfcapError("line too long for DTW alignment (over about 60 s): split it")
     wp, total = dtw(b, a)
     cost = total / len(wp) / np.sqrt(a.shape[1])
-    if cost > max_cost:
-        raise PerfcapError(f"the transcript does not match the audio (alignment cost {cost:.2f} > {max_cost})")
+    wp_r, total_r = dtw(np.ascontiguousarray(b[::-1]), a)
+    ratio = (total / len(wp)) / (total_r / len(wp_r))
+    if cost > max_cost or ratio > max_ratio:
+        raise PerfcapError(f"the transcript does not match the audio (alignment cost {cost:.2f}, "
+                           f"{ratio:.2f} of a scrambled alignment's)")
     # map TTS frame -> recording frame (mean over the path)
     m = np.zeros(len(b))
     cnt = np.zeros(len(b))
