@@ -43,14 +43,17 @@ def test_animate_with_transcript_closes_on_bilabials(tmp_path, wav_line):
     assert np.mean([ap[int((p["start"] + p["end"]) * 50)] < 0.03 for p in bil]) > 0.8
 
 
-def test_transcript_mismatch_and_bad_args(tmp_path, wav_line):
-    r = run("animate", wav_line, "--transcript", "zebras quietly eat yellow lemons in Tokyo on weekends",
-            "--lang", "es", "-o", tmp_path / "x.json")
-    assert r.returncode == 2 and "does not match" in r.stderr and "Traceback" not in r.stderr
-    r = run("animate", wav_line, "-o", wav_line)
-    assert r.returncode == 2 and "refusing to write over the input" in r.stderr
-    r = run("animate", wav_line, "-o", tmp_path / "x.json", "--model", wav_line)
-    assert r.returncode == 2 and "not a perfcap speech model" in r.stderr
+def test_transcript_mismatch_and_bad_args(tmp_path, wav_line, capsys):
+    for args, msg in (
+        (["--transcript", "zebras quietly eat yellow lemons in Tokyo on weekends", "--lang", "es",
+          "-o", tmp_path / "x.json"], "does not match"),
+        (["-o", wav_line], "refusing to write over the input"),
+        (["-o", tmp_path / "x.json", "--model", wav_line], "not a perfcap speech model"),
+    ):
+        assert main(["speech", "animate", str(wav_line), *map(str, args)]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, err
+    assert not (tmp_path / "x.json").exists()
 
 
 def test_silent_file_gives_still_animation(tmp_path):

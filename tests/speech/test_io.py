@@ -51,7 +51,9 @@ def test_audio_formats(tmp_path, en_line):
         assert abs(len(b) - len(a)) < 200 and b.dtype == np.float32
 
 
-def test_bad_audio_gives_clear_errors(tmp_path, wav_line):
+def test_bad_audio_gives_clear_errors(tmp_path, wav_line, capsys):
+    from perfcap.cli.main import main
+
     (tmp_path / "empty.wav").write_bytes(b"")
     (tmp_path / "text.wav").write_text("this is not audio at all\n" * 20)
     data = wav_line.read_bytes()
@@ -60,9 +62,14 @@ def test_bad_audio_gives_clear_errors(tmp_path, wav_line):
                       ("missing.wav", "not found")):
         with pytest.raises(PerfcapError, match=msg):
             audio.load(tmp_path / name)
-        r = subprocess.run([sys.executable, "-m", "perfcap", "speech", "animate", str(tmp_path / name), "-o",
-                            str(tmp_path / "o.json")], capture_output=True, text=True)
-        assert r.returncode == 2 and "Traceback" not in r.stderr and msg in r.stderr, r.stderr
+        assert main(["speech", "animate", str(tmp_path / name), "-o", str(tmp_path / "o.json")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("perfcap: error:") and msg in err, err
+    # one real process: exit status 2, the message, no traceback
+    r = subprocess.run([sys.executable, "-m", "perfcap", "speech", "animate", str(tmp_path / "cut.wav"), "-o",
+                        str(tmp_path / "o.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "truncated" in r.stderr, r.stderr
+    assert not (tmp_path / "o.json").exists()
 
 
 def test_features_shape_and_streaming():
