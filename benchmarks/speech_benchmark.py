@@ -3,6 +3,8 @@ resample to 30 fps, JSON export) on a long file. Prints numbers; no assertions.
 
     .venv/bin/python benchmarks/speech_benchmark.py [--minutes 60] [--threads 1 2] [--rate 44100]
 
+Wall time depends on what else runs on the machine; the CPU time of the run (user + system) is printed
+too, with the load average, so a figure measured on a shared machine can be read for an idle one.
 The test file is espeak-ng speech (with pauses) tiled to the length asked, written as 16-bit mono WAV at
 ``--rate`` in a temporary folder. Each measurement runs in a fresh subprocess, so peak RSS
 (``ru_maxrss``) is that run's own.
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -23,6 +26,7 @@ import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[2]))
 from perfcap.speech import audio, infer, export
+ru0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
 x = audio.load(sys.argv[1])
 t1 = time.perf_counter()
@@ -30,7 +34,9 @@ c = infer.animate(x, fps=30)
 t2 = time.perf_counter()
 export.write(c, sys.argv[3])
 t3 = time.perf_counter()
-print(json.dumps({"audio_s": len(x) / 16000, "load_s": t1 - t0, "animate_s": t2 - t1, "export_s": t3 - t2,
+ru1 = resource.getrusage(resource.RUSAGE_SELF)
+cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+print(json.dumps({"cpu_s": cpu, "audio_s": len(x) / 16000, "load_s": t1 - t0, "animate_s": t2 - t1, "export_s": t3 - t2,
                   "total_s": t3 - t0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -75,9 +81,10 @@ def main() -> None:
                 print(r.stderr[-2000:])
                 continue
             m = json.loads(r.stdout.strip().splitlines()[-1])
-            print(f"threads={th}: total {m['total_s']:.2f} s = {m['audio_s'] / m['total_s']:.0f}x real time "
-                  f"(load {m['load_s']:.2f} s, animate {m['animate_s']:.2f} s, export {m['export_s']:.2f} s), "
-                  f"peak RSS {m['peak_rss_mb']:.0f} MB")
+            print(f"threads={th}: wall {m['total_s']:.2f} s = {m['audio_s'] / m['total_s']:.0f}x real time "
+                  f"(load {m['load_s']:.2f} s, animate {m['animate_s']:.2f} s, export {m['export_s']:.2f} s); "
+                  f"CPU time {m['cpu_s']:.2f} s = {m['audio_s'] / m['cpu_s']:.0f}x real time per core; "
+                  f"peak RSS {m['peak_rss_mb']:.0f} MB; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
 
 
 if __name__ == "__main__":

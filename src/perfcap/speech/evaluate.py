@@ -114,8 +114,24 @@ def nonspeech(model) -> dict:
     return out
 
 
-def real_recordings(model) -> dict:
+def asr_hypothesis(a: np.ndarray) -> str:
+    """pocketsphinx's English recognition of 16 kHz audio (default LM): a pseudo-transcript."""
+    from pocketsphinx import Decoder
+
+    d = Decoder(loglevel="FATAL")
+    d.start_utt()
+    d.process_raw((np.clip(a, -1, 1) * 32767).astype(np.int16).tobytes(), full_utt=True)
+    d.end_utt()
+    return d.hyp().hypstr if d.hyp() else ""
+
+
+def real_recordings(model, english_reference: bool = True) -> dict:
+    """Model behaviour on the real recordings. For the English ones a pseudo-reference: pocketsphinx's
+    recognised words, forced-aligned, through the rules (not ground truth: recognition errors included)."""
     from perfcap.config import shared_path
+    from perfcap.errors import PerfcapError
+    from perfcap.speech import align
+    from perfcap.speech.rules import curves_from_phones
 
     folder = shared_path("data", "speech")
     out = {}
@@ -134,6 +150,17 @@ def real_recordings(model) -> dict:
             "open_fraction_in_loud_frames": round(float((lip_aperture(c)[speech] > 0.1).mean()), 4),
             "closures_per_second": round(float(((lip_aperture(c)[1:] < 0.03) & (lip_aperture(c)[:-1] >= 0.03)).sum() / (len(a) / SR)), 3),
         }
+        if english_reference and not f.name.startswith("french"):
+            hyp = asr_hypothesis(a)
+            try:
+                phones = align.align_pocketsphinx(a, hyp)
+            except PerfcapError as e:
+                out[f.name]["asr_reference"] = {"hypothesis": hyp, "error": str(e)}
+                continue
+            ref = curves_from_phones(phones, 100.0, len(c) / 100.0)
+            m = metrics(c, ref)
+            m.pop("per_control")
+            out[f.name]["asr_reference"] = {"hypothesis": hyp, **m}
     return out
 
 
