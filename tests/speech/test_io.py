@@ -79,3 +79,10 @@ def test_features_shape_and_streaming():
     assert f.shape == (len(x) // 160 + 1, 39)
     g = infer.features_streamed(x)
     assert g.shape == f.shape and np.abs(g - f).max() < 1e-3
+
+
+def test_mel_filters_equal_librosa():
+    import librosa
+
+    ref = librosa.filters.mel(sr=16000, n_fft=512, n_mels=40, fmin=20, fmax=7600)
+    assert np.abs(features.mel_filters() - ref).max() < 1e-6

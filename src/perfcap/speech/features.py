@@ -2,7 +2,7 @@
 
 Frames: 25 ms Hann window (400 samples at 16 kHz, FFT 512), **hop 10 ms (160 samples), 100 frames/s**; frame
 ``k`` is centred at ``k * 10 ms`` (the signal is zero-padded by half a window at both ends), so a file of
-``n`` samples has ``n // 160 + 1`` frames. 40 mel bands 20..7600 Hz (``librosa.filters.mel``, Slaney),
+``n`` samples has ``n // 160 + 1`` frames. 40 mel bands 20..7600 Hz (Slaney, equal to ``librosa.filters.mel``),
 log with a 1e-6 floor, orthonormal DCT-II. Deltas: regression over +-2 frames (HTK). Computed with torch
 (STFT as a matmul-free ``torch.stft``), which is faster than librosa on long files and gives the same values
 as ``librosa.feature.mfcc`` up to the energy channel and the padding mode.
@@ -25,12 +25,40 @@ N_FEATURES = 3 * N_MFCC
 FPS = SR / HOP  # 100.0
 
 
+def _hz_to_mel(f: np.ndarray) -> np.ndarray:
+    f = np.asarray(f, dtype=np.float64)
+    f_sp, min_log_hz, logstep = 200.0 / 3, 1000.0, np.log(6.4) / 27.0
+    m = f / f_sp
+    return np.where(f >= min_log_hz, min_log_hz / f_sp + np.log(np.maximum(f, 1e-10) / min_log_hz) / logstep, m)
+
+
+def _mel_to_hz(m: np.ndarray) -> np.ndarray:
+    m = np.asarray(m, dtype=np.float64)
+    f_sp, min_log_hz, logstep = 200.0 / 3, 1000.0, np.log(6.4) / 27.0
+    min_log_mel = min_log_hz / f_sp
+    return np.where(m >= min_log_mel, min_log_hz * np.exp(logstep * (m - min_log_mel)), f_sp * m)
+
+
+def mel_filters(sr: int = SR, n_fft: int = N_FFT, n_mels: int = N_MELS, fmin: float = 20.0,
+                fmax: float = 7600.0) -> np.ndarray:
+    """Slaney-style mel filterbank ``[n_mels, n_fft // 2 + 1]``, equal to ``librosa.filters.mel`` (default
+    ``htk=False, norm="slaney"``), without importing librosa (a second of start-up)."""
+    fftfreqs = np.linspace(0, sr / 2, 1 + n_fft // 2)
+    mel_f = _mel_to_hz(np.linspace(_hz_to_mel(fmin), _hz_to_mel(fmax), n_mels + 2))
+    fdiff = np.diff(mel_f)
+    ramps = mel_f[:, None] - fftfreqs[None, :]
+    lower = -ramps[:-2] / fdiff[:-1, None]
+    upper = ramps[2:] / fdiff[1:, None]
+    w = np.maximum(0, np.minimum(lower, upper))
+    w *= (2.0 / (mel_f[2:n_mels + 2] - mel_f[:n_mels]))[:, None]
+    return w.astype(np.float32)
+
+
 @functools.lru_cache(maxsize=1)
 def _mats() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    import librosa
     from scipy.fft import dct
 
-    mel = torch.from_numpy(librosa.filters.mel(sr=SR, n_fft=N_FFT, n_mels=N_MELS, fmin=20, fmax=7600)).float()
+    mel = torch.from_numpy(mel_filters())
     d = torch.from_numpy(dct(np.eye(N_MELS), type=2, norm="ortho", axis=0)[:N_MFCC]).float()  # [13, 40]
     win = torch.hann_window(WIN, periodic=True)
     return mel, d, win
