@@ -201,17 +201,47 @@ def _initial_root(skel: Skeleton, layout: Layout, config: np.ndarray, root: int,
     return p_rot.T @ rot, p_rot.T @ (t - p_pos)
 
 
+def _random_rotvec(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``[n, 3]`` rotation vectors of uniformly random direction and angle in ``[0, pi]`` rad."""
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    return axis * rng.uniform(0.0, np.pi, (n, 1))
+
+
+def _limb(parents: np.ndarray, root: int, joint: int) -> list[int]:
+    """``joint`` and its ancestors up to, not including, the nearest branching joint (more than one child)
+    or ``root``: ``UpperArm_L`` gives ``[UpperArm_L, Shoulder_L]`` (the chest branches)."""
+    n_children = np.bincount(parents[parents >= 0], minlength=len(parents))
+    if joint == root:
+        return []
+    out = [joint]
+    j = parents[joint]
+    while j >= 0 and j != root and n_children[j] == 1:
+        out.append(int(j))
+        j = parents[j]
+    return out
+
+
 def _first_frame(problem: _FrameProblem, rest_rot: np.ndarray, root_pos: np.ndarray, vis: np.ndarray,
-                 target: np.ndarray, restarts: int, rng: np.random.Generator, good_rms_cm: float = 0.5,
+                 target: np.ndarray, restarts: int, rng: np.random.Generator, bad_cm: float = 0.3,
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Fit the first solved frame from the rest pose (root placed rigidly) and ``restarts`` random
-    perturbations of it (rotation vectors ``N(0, 0.6 rad)`` on the non-root joints); the start of lowest
-    marker cost is then re-linearized twice so the damping toward the rest pose fades. Restarts stop
-    early once the markers fit to ``good_rms_cm`` RMS."""
+    """Fit the first solved frame from the rest pose (root placed rigidly), then up to ``restarts``
+    restarts against local minima (a limb bent or twisted the wrong way), two targeted for one global:
+
+    - *targeted*: from the best fit so far, uniformly random rotations on the limb (:func:`_limb`) that
+      carries the worst-fitting marker (limbs are nearly independent, so one limb at a time; the Bandai rest
+      pose is far from any real pose at the shoulders: local minima there are more than a small turn away);
+    - *global*: from the rest pose, ``N(0, 0.6 rad)`` on every non-root joint.
+
+    The fit of lowest marker cost is re-linearized twice so the damping toward its start fades. Restarts
+    stop once every marker fits within ``bad_cm``."""
     n_par = 3 + 3 * len(problem.solved)
     n_vis = 3 * int(vis.sum())
+    vis_idx = np.nonzero(vis)[0]
+    not_root = problem.solved != problem.root
 
-    def fit(rot: np.ndarray, pos: np.ndarray, x: np.ndarray, passes: int) -> tuple[float, np.ndarray, np.ndarray]:
+    def fit(rot: np.ndarray, pos: np.ndarray, x: np.ndarray, passes: int
+            ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         for _ in range(passes):
             problem.start(rot, pos, vis, target)
             res = least_squares(problem.residuals, x, jac=problem.jacobian, method="lm", max_nfev=100,
@@ -219,19 +249,26 @@ def _first_frame(problem: _FrameProblem, rest_rot: np.ndarray, root_pos: np.ndar
             l_rot, l_pos, _, _ = problem.pose(res.x)
             rot, pos = l_rot.copy(), l_pos[problem.root].copy()
             x = np.zeros(n_par)
-        return float(np.sum(res.fun[:n_vis] ** 2)), rot, pos
+        per_marker = np.linalg.norm(res.fun[:n_vis].reshape(-1, 3), axis=-1)
+        return float(np.sum(per_marker**2)), rot, pos, per_marker
 
-    best = (np.inf, rest_rot, root_pos)
-    for i in range(restarts + 1):
+    best = fit(rest_rot, root_pos, np.zeros(n_par), 1)
+    for i in range(restarts):
+        if best[3].max() < bad_cm:  # every marker fits: no local minimum to escape
+            break
         x = np.zeros(n_par)
-        if i:
-            x[6:] = rng.normal(0.0, 0.6, n_par - 6)  # params 3:6 are the root's rotation, already fitted
-        cand = fit(rest_rot, root_pos, x, 1)
+        worst = vis_idx[int(np.argmax(best[3]))]
+        limb = _limb(problem.parents, problem.root, int(problem.joints[worst, np.argmax(problem.weights[worst])]))
+        chain = np.isin(problem.solved, limb)
+        if i % 3 != 2 and chain.any():
+            x[3:] = (_random_rotvec(rng, len(chain)) * chain[:, None]).ravel()
+            cand = fit(best[1], best[2], x, 1)
+        else:
+            x[3:] = (rng.normal(0.0, 0.6, (len(chain), 3)) * not_root[:, None]).ravel()
+            cand = fit(rest_rot, root_pos, x, 1)
         if cand[0] < best[0]:
             best = cand
-        if best[0] < good_rms_cm**2 * vis.sum():  # every marker fits: no local minimum to escape
-            break
-    return fit(best[1], best[2], np.zeros(n_par), 2)[1:]
+    return fit(best[1], best[2], np.zeros(n_par), 2)[1:3]
 
 
 def solve_baseline(
@@ -245,7 +282,7 @@ def solve_baseline(
     damping_cm_per_rad: float = 0.5,
     damping_root: float = 0.01,
     max_nfev: int = 10,
-    restarts: int = 6,
+    restarts: int = 16,
 ) -> Solution:
     """Solve a marker take frame by frame by nonlinear least squares (see the module docstring).
 
