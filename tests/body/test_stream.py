@@ -14,8 +14,9 @@ def test_stream_batch_contents(small_db, layout):
     occluded = b["visible"] == 0
     assert occluded.any() and (b["markers"][occluded] == 0).all()
     # clean markers in the local frame are LBS of the local joints: the frame is one rigid transform
-    clean = lbs(b["joint_rot"], b["joint_pos"], s.layout.joints, torch.ones_like(s.weights),
-                b["config"] / s.weights[None, :, :, None].clamp_min(1e-9) * (s.weights[None, :, :, None] > 0))
+    w = s.weights[None, :, :, None]
+    z = torch.where(w > 0, b["config"] / w.clamp_min(1e-9), 0.0)  # undo the pre-weighting
+    clean = lbs(b["joint_rot"], b["joint_pos"], s.layout.joints, s.weights, z)
     torch.testing.assert_close(clean, b["clean"], atol=1e-3, rtol=0)
     # the reference joint (hips) sits near the frame origin, upright-ish
     hips = b["joint_pos"][:, small_db.skeleton.index("Hips")]

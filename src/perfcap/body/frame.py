@@ -103,18 +103,20 @@ def drop_violators(markers: torch.Tensor, visible: torch.Tensor, lo: torch.Tenso
     """
     d = torch.cdist(markers, markers)  # [B, N, N]
     excess = (lo - d).clamp_min(0) + (d - hi).clamp_min(0)
-    bad = excess > 0
+    bad = (excess > 0).to(markers.dtype)
     inl = visible.clone()
+    active = torch.arange(markers.shape[0])
     for _ in range(markers.shape[-2] - 2):
-        pair_ok = inl[:, :, None] & inl[:, None, :]
-        n_viol = (bad & pair_ok).sum(-1)  # [B, N]
-        rows = n_viol.max(-1).values > 0
-        if not bool(rows.any()):
+        # Counts by batched mat-vec (broken pairs with current inliers); only rows still in violation go on.
+        w = inl[active].to(markers.dtype)[..., None]  # [A, N, 1]
+        n_viol = (bad[active] @ w)[..., 0] * w[..., 0]
+        has = n_viol.amax(-1) > 0
+        if not bool(has.any()):
             break
-        score = n_viol.float() * 1e4 + (excess * pair_ok).sum(-1)
+        active, n_viol, w = active[has], n_viol[has], w[has]
+        score = n_viol * 1e4 + (excess[active] @ w)[..., 0]
         score = torch.where(n_viol > 0, score, torch.full_like(score, -1.0))
-        r = torch.nonzero(rows)[:, 0]
-        inl[r, score[r].argmax(-1)] = False
+        inl[active, score.argmax(-1)] = False
     return inl
 
 

@@ -364,11 +364,37 @@ def solution_to_bvh(sol: Solution, root_joint: int) -> Bvh:
     return bvh
 
 
+def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, global_pos: np.ndarray,
+                  positions: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    """Marker reconstruction error (mm) of the observed samples ``[n]``: markers re-synthesized from the
+    solved joints (``[F, J, 3, 3]``, ``[F, J, 3]`` cm) and the configuration ``[M, K, 3]``, against the
+    observed positions ``[F, M, 3]`` where not ``missing [F, M]``."""
+    from perfcap.body.synth import lbs_layout
+
+    x = lbs_layout(global_rot, global_pos, layout, config)
+    return (np.linalg.norm(x - positions, axis=-1)[~missing] * 10.0).astype(np.float32)
+
+
+@dataclass
+class SolveReport:
+    frames: int
+    used: float  # fraction of marker samples the solve kept (visible and not outliers)
+    marker_error_mm: np.ndarray  # [n] reconstruction error of the observed samples
+    skeleton: Skeleton
+    global_pos: np.ndarray | None  # [F, J, 3] cm, kept only when asked (previews)
+
+    def summary(self) -> dict:
+        e = self.marker_error_mm
+        return {"frames": self.frames, "used_fraction": self.used,
+                "marker_error_mm": {"mean": float(e.mean()), "median": float(np.median(e)),
+                                    "p90": float(np.percentile(e, 90)), "p99": float(np.percentile(e, 99))}}
+
+
 def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
                       out: str | os.PathLike, inputs: tuple = (), calibrate: bool = True, bf16: bool = True,
-                      progress: bool = False) -> float:
-    """Solve a take straight into a BVH file, chunk by chunk (bounded memory for hour-long takes).
-    Written atomically. Returns the fraction of marker samples the solve used."""
+                      progress: bool = False, keep_pose: bool = False) -> SolveReport:
+    """Solve a take straight into a BVH file, chunk by chunk (bounded memory for hour-long takes),
+    written atomically; returns what was used and the marker reconstruction error."""
     from perfcap.anim.bvh import format_bvh
     from perfcap.anim.io import atomic_path
 
@@ -378,24 +404,28 @@ def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.n
     skel = Skeleton(list(plan.skeleton.names), plan.skeleton.parents.copy(), plan.skeleton.offsets.copy(),
                     dict(plan.skeleton.end_sites))
     chans = bvh_layout(skel, solver.root_joint)
-    used = 0
+    used, errs, poses = 0, [], []
     out = Path(out)
     with atomic_path(out, inputs) as tmp, open(tmp, "w") as fh:
-        header_done = False
         for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress):
             lp = np.broadcast_to(skel.offsets, c.global_pos.shape).copy()
             lp[:, solver.root_joint] = c.root_pos
             part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
             part.motion = pose_to_channels(part, c.local_rot, lp)
-            if not header_done:
+            if c.start == 0:
                 skel.offsets[solver.root_joint] = c.root_pos[0]
                 head = format_bvh(Bvh(skel, chans, part.motion[:0], 1.0 / rate_hz))
                 fh.write(head.replace("Frames: 0", f"Frames: {f}"))
-                header_done = True
             fmt = " ".join(["%.6f"] * part.motion.shape[1])
             fh.write("\n".join(fmt % tuple(row) for row in part.motion) + "\n")
             used += int(c.inliers.sum())
-    return used / positions[..., 0].size
+            sl = slice(c.start, c.start + len(c.root_pos))
+            errs.append(marker_errors(solver.layout, plan.config, c.global_rot, c.global_pos, positions[sl],
+                                      missing[sl]))
+            if keep_pose:
+                poses.append(c.global_pos.astype(np.float32))
+    return SolveReport(f, used / positions[..., 0].size, np.concatenate(errs), plan.skeleton,
+                       np.concatenate(poses) if keep_pose else None)
 
 
 # ---------------------------------------------------------------- CLI
@@ -408,6 +438,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--up", choices=["x", "y", "z"], help="up axis of the take (default: from the file type)")
     p.add_argument("--no-calibrate", action="store_true", help="use the layout's mean marker offsets")
     p.add_argument("--fp32", action="store_true", help="run the network in float32 instead of bfloat16")
+    p.add_argument("--preview", help="also render the observed markers over the solved skeleton (.mp4 or .gif)")
+    p.add_argument("--report", help="write a JSON report (marker reconstruction error, samples used)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -424,8 +456,30 @@ def run(args: argparse.Namespace) -> int:
                                f"{solver.model.cfg.num_markers}")
     take = read_markers(args.take, up=args.up)
     positions, missing = map_to_layout(take, solver.layout)
-    used = solve_to_bvh_file(solver, positions, missing, take.rate_hz, args.output, inputs=(args.take,),
-                             calibrate=not args.no_calibrate, bf16=not args.fp32, progress=True)
-    print(f"wrote {args.output}: {positions.shape[0]} frames at {take.rate_hz:g} Hz, "
-          f"{used * 100:.1f} % of marker samples used")
+    for extra in (args.preview, args.report):
+        if extra:
+            check_output(extra, [args.take, args.output])
+    rep = solve_to_bvh_file(solver, positions, missing, take.rate_hz, args.output, inputs=(args.take,),
+                            calibrate=not args.no_calibrate, bf16=not args.fp32, progress=True,
+                            keep_pose=bool(args.preview))
+    e = rep.summary()["marker_error_mm"]
+    print(f"wrote {args.output}: {rep.frames} frames at {take.rate_hz:g} Hz, {rep.used * 100:.1f} % of marker "
+          f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
+          f"p90 {e['p90']:.1f}")
+    if args.report:
+        import json
+
+        from perfcap.anim.io import write_text_atomic
+
+        write_text_atomic(args.report, json.dumps({"take": str(args.take), **rep.summary()}, indent=1) + "\n",
+                          inputs=[args.take])
+    if args.preview:
+        from perfcap.body.preview import render_preview
+
+        step = max(1, int(round(take.rate_hz / 30.0)))  # previews play at about 30 fps, in real time
+        obs = np.where(missing[..., None], 0.0, positions)[::step]
+        render_preview(rep.skeleton, rep.global_pos[::step], None, obs, missing[::step], solver.layout.names,
+                       args.preview, fps=take.rate_hz / step, inputs=[args.take],
+                       title=f"{Path(args.take).name}: observed markers over the solved skeleton")
+        print(f"wrote {args.preview}")
     return 0
