@@ -17,8 +17,9 @@ tracking solver, not a pose prior.
 The Jacobian is analytic: a right perturbation ``exp(eps)`` of joint ``j``'s global rotation moves a
 point ``y`` of its subtree by ``(G_j eps) x (y - p_j)``, and ``eps = J_r(theta) dtheta`` with ``J_r`` the
 right Jacobian of SO(3). A frame costs at most ``max_nfev`` (10) LM iterations of a ``[3V + 3 + 3S, 3 + 3S]``
-system (``V`` visible markers, ``S`` solved joints): measured about 60 frames/s on clean markers and 30
-frames/s under the paper's noise, on one core of the shared 2-core machine.
+system (``V`` visible markers, ``S`` solved joints): measured 127 frames per CPU-second on clean markers
+and 57 under the paper's noise (a 245-frame take, first-frame restarts included; one thread), which was
+30-70 frames/s of wall time on the shared 2-core machine when it was lightly loaded.
 
 First frame: the root is placed by a rigid (Kabsch) fit of the torso markers to their rest-pose
 positions (:func:`perfcap.body.frame.kabsch`, dropping badly fitting markers), the other joints start at
