@@ -50,7 +50,7 @@ def test_bad_label_files(tmp_path):
     p.write_text("x0,y0\n1,2\n")
     with pytest.raises(PerfcapError, match="frame"):
         load_labels(p)
-    q = tmp_path / "bad.pts"
+    q = tmp_path / "bad_7.pts"
     q.write_text("version: 1\nn_points: 3\n{\n1 2\n3 4\n}\n")
     with pytest.raises(PerfcapError, match="says 3 points"):
         load_labels(q)

@@ -71,8 +71,10 @@ def to_crop(points: np.ndarray, m: np.ndarray) -> np.ndarray:
 
 def from_crop(points: np.ndarray, m: np.ndarray) -> np.ndarray:
     """``[..., 2]`` crop pixels -> source pixels (inverse of :func:`to_crop`)."""
-    a = np.linalg.inv(m[:, :2])
-    return (np.asarray(points) - m[:, 2]) @ a.T
+    (a, b), (c, d) = m[0, :2], m[1, :2]
+    det = a * d - b * c
+    inv = np.array([[d, -b], [-c, a]]) / det  # 2x2 inverse by hand: np.linalg.inv costs ~0.1 ms here
+    return (np.asarray(points) - m[:, 2]) @ inv.T
 
 
 class CropStabilizer:
