@@ -88,6 +88,25 @@ def remove_outliers(positions: torch.Tensor, visible: torch.Tensor, lo: np.ndarr
     return torch.cat(out)
 
 
+def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                         min_frames: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Distance ranges ``[M, M]`` (cm) widened for this take: each pair's training range, united with the
+    same range re-centred on the take's median distance of that pair. Another studio places markers its
+    own way (a back-waist marker 10 cm lower, a shin marker near the ankle); without this every frame of
+    its takes would lose those markers as outliers. Real outliers are rare per pair, so the median
+    ignores them. ``positions [F, M, 3]``, ``missing [F, M]`` (a sample of frames is enough)."""
+    import warnings
+
+    x = torch.as_tensor(positions, dtype=torch.float32)
+    both = ~missing[:, :, None] & ~missing[:, None, :]
+    d = np.where(both, torch.cdist(x, x).numpy(), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pairs never seen together keep the training range
+        med = np.nanmedian(d, axis=0)
+    shift = np.where((both.sum(0) >= min_frames) & np.isfinite(med), med - (lo + hi) / 2, 0.0)
+    return np.minimum(lo, lo + shift), np.maximum(hi, hi + shift)
+
+
 def torso_scale(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarray, reference: TorsoReference) -> float:
     """Actor size relative to the training reference: median ratio of torso pair distances."""
     d = torch.cdist(positions[:, torso], positions[:, torso])
@@ -207,42 +226,123 @@ def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_join
     return local, root_pos, g_rot2, g_pos2
 
 
+def _rotvec_to_mat(v: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors ``[..., 3]`` to matrices, smooth through zero (for gradients at the identity)."""
+    theta2 = (v * v).sum(-1, keepdim=True)[..., None]
+    theta = torch.sqrt(theta2 + 1e-12)
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(v.shape[:-1] + (3, 3))
+    a = torch.sin(theta) / theta
+    b = (1 - torch.cos(theta)) / (theta2 + 1e-12)
+    return torch.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
+
+
+def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
+                positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 30,
+                prior_rot: float = 30.0, prior_pos: float = 0.5, huber_cm: float = 2.0, gate_cm: float = 6.0,
+                smooth_frames: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the network's pose to the inlier markers, staying near it where markers say nothing.
+
+    Minimizes, per frame, ``sum huber(|LBS(pose) - x|) + prior_rot |d_rot|^2 + prior_pos |d_root|^2`` over
+    small rotation-vector corrections ``d_rot`` of every local rotation and a root translation
+    correction (cm). The network gives a robust start and fills in what is occluded; the fit removes
+    the last centimetres the network cannot see (this actor's exact proportions and marker placement).
+    Markers farther than ``gate_cm`` (or 3 times their typical residual) from the network's pose are
+    left out: the network saw through
+    the noise, and a marker it disagrees with that much is more likely a shifted or swapped one that
+    outlier removal let through. The corrections are smoothed over ``smooth_frames`` (Savitzky-Golay)
+    so the fit adds no jitter. ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]``, ``positions [F, M, 3]``,
+    ``inliers [F, M]``.
+    """
+    f = local_rot.shape[0]
+    r0 = torch.as_tensor(local_rot, dtype=torch.float32)
+    p0 = torch.as_tensor(root_pos, dtype=torch.float32)
+    target = torch.as_tensor(positions, dtype=torch.float32)
+    mask = torch.as_tensor(inliers, dtype=torch.float32)
+    offsets = torch.as_tensor(skel.offsets, dtype=torch.float32)
+    w = torch.as_tensor(layout.weights, dtype=torch.float32)
+    cfg = torch.as_tensor(config, dtype=torch.float32)
+    d_rot = torch.zeros(f, skel.num_joints, 3, requires_grad=True)
+    d_pos = torch.zeros(f, 3, requires_grad=True)
+    opt = torch.optim.Adam([d_rot, d_pos], lr=0.03)
+    from perfcap.body.synth import lbs
+
+    def pose(d_r, d_p):
+        lp = offsets.expand(f, -1, -1).clone()
+        lp[:, root_joint] = p0 + d_p * 10.0  # d_pos in decimetres: one learning rate fits both
+        return fk(_rotvec_to_mat(d_r) @ r0, lp, skel.parents)
+
+    with torch.no_grad():
+        g_rot, g_pos = pose(d_rot, d_pos)
+        res0 = (lbs(g_rot, g_pos, layout.joints, w, cfg) - target).norm(dim=-1)
+        # Per marker, the gate widens to 3x its typical residual: a marker this actor wears elsewhere
+        # than the layout says is off in every frame and still informative; a shifted one is off alone.
+        typical = torch.stack([res0[mask[:, m] > 0, m].median() if bool((mask[:, m] > 0).any()) else
+                               torch.tensor(0.0) for m in range(res0.shape[1])])
+        mask = mask * (res0 < torch.clamp(3.0 * typical, min=gate_cm)).float()
+    with torch.enable_grad():
+        for _ in range(iters):
+            g_rot, g_pos = pose(d_rot, d_pos)
+            res = (lbs(g_rot, g_pos, layout.joints, w, cfg) - target).norm(dim=-1)
+            data = torch.where(res < huber_cm, 0.5 * res ** 2, huber_cm * (res - 0.5 * huber_cm)) * mask
+            loss = data.sum() + prior_rot * (d_rot ** 2).sum() + prior_pos * ((d_pos * 10.0) ** 2).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        d_r = torch.as_tensor(savgol(d_rot.numpy(), smooth_frames, 2), dtype=torch.float32)
+        d_p = torch.as_tensor(savgol(d_pos.numpy(), smooth_frames, 2), dtype=torch.float32)
+        rot = (_rotvec_to_mat(d_r) @ r0).numpy().astype(np.float64)
+        return rot, (p0 + d_p * 10.0).numpy().astype(np.float64)
+
+
 def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndarray, positions: np.ndarray,
-                     inliers: np.ndarray, shrink: float = 0.5, max_cm: float = 4.0) -> np.ndarray:
+                     inliers: np.ndarray, shrink: float = 0.25, max_cm: float = 6.0) -> np.ndarray:
     """This actor's marker offsets ``[M, K, 3]`` measured in the solved joints' frames.
 
-    For single-influence markers the median local offset over inlier frames, pulled ``shrink`` of the way
-    back to the layout mean and clamped to ``max_cm`` from it (what the network saw in training);
-    blended markers keep the mean.
+    Per marker, the offsets that best explain its inlier samples by least squares over frames
+    (``x - sum_k w_k p_k = sum_k w_k R_k o_k``, linear in the offsets, so blended markers calibrate too;
+    a single-joint marker uses the median for robustness), pulled ``shrink`` of the way back to the
+    layout mean and clamped to ``max_cm`` from it (what the network saw in training).
     """
     cfg = layout.offsets.copy()
     for m in range(layout.num_markers):
-        if (layout.weights[m] > 0).sum() != 1 or inliers[:, m].sum() < 10:
-            continue
-        j = layout.joints[m, 0]
         v = inliers[:, m]
-        loc = np.einsum("fba,fb->fa", global_rot[v, j], positions[v, m] - global_pos[v, j])
-        delta = (1 - shrink) * (np.median(loc, axis=0) - layout.offsets[m, 0])
-        norm = np.linalg.norm(delta)
-        cfg[m, 0] = layout.offsets[m, 0] + delta * min(1.0, max_cm / max(norm, 1e-9))
+        ks = np.nonzero(layout.weights[m] > 0)[0]
+        if v.sum() < 10:
+            continue
+        js, ws = layout.joints[m, ks], layout.weights[m, ks]
+        r = global_rot[v][:, js]  # [n, k, 3, 3]
+        rest = positions[v, m] - np.einsum("k,nkc->nc", ws, global_pos[v][:, js])
+        if len(ks) == 1:
+            est = np.median(np.einsum("nba,nb->na", r[:, 0], rest), axis=0)[None]
+        else:
+            a = np.concatenate([w * r[:, i] for i, w in enumerate(ws)], axis=-1).reshape(-1, 3 * len(ks))
+            est = np.linalg.lstsq(a, rest.reshape(-1), rcond=None)[0].reshape(len(ks), 3)
+        delta = (1 - shrink) * (est - layout.offsets[m, ks])
+        norm = np.linalg.norm(delta, axis=-1, keepdims=True)
+        cfg[m, ks] = layout.offsets[m, ks] + delta * np.minimum(1.0, max_cm / np.maximum(norm, 1e-9))
     return cfg
 
 
 @dataclass
 class TakePlan:
-    """What a take's solve fixes once for all frames: actor size, marker configuration, bone lengths."""
+    """What a take's solve fixes once for all frames: actor size, marker configuration, bone lengths,
+    and the marker distance ranges for outlier removal."""
 
     reference: TorsoReference
     config: np.ndarray  # [M, K, 3] cm
     skeleton: Skeleton
+    dist_lo: np.ndarray  # [M, M] cm
+    dist_hi: np.ndarray
 
 
-def _raw_solve(solver: LoadedSolver, x: torch.Tensor, visible: torch.Tensor, reference: TorsoReference,
-               config: np.ndarray, bf16: bool, max_gap: int = 0) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
-    """Outlier removal, local frames and the network on frames ``x [F, M, 3]``: world transforms of all
-    skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered) and the inliers ``[F, M]``."""
+def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, reference: TorsoReference,
+               config: np.ndarray, bf16: bool, max_gap: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Local frames and the network on frames ``x [F, M, 3]`` with outlier-free ``inl [F, M]``: world
+    transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered)."""
     torso = solver.layout.indices(list(TORSO_MARKERS))
-    inl = remove_outliers(x, visible, solver.dist_lo, solver.dist_hi)
     rigid = torso[reference.rigid.numpy()]
     ref = reference.with_offsets(torch.as_tensor(config[rigid, 0], dtype=torch.float32))
     f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
@@ -253,11 +353,11 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, visible: torch.Tensor, ref
     g_pos = np.zeros((x.shape[0], n, 3))
     g_rot[:, solver.joints] = (f_rot[:, None] @ rot_l).numpy()
     g_pos[:, solver.joints] = to_world(f_rot, f_t, pos_l).numpy()
-    return g_rot, g_pos, inl
+    return g_rot, g_pos
 
 
 def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
-              calibrate: bool, bf16: bool = True, sample: int = 20000) -> TakePlan:
+              calibrate: bool, bf16: bool = True, sample: int = 4000) -> TakePlan:
     """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
     frames spread over the take, so a long take needs one pass of this and one streaming pass."""
     f = positions.shape[0]
@@ -265,14 +365,15 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
     vis = torch.as_tensor(~missing[idx])
     torso = solver.layout.indices(list(TORSO_MARKERS))
-    inl = remove_outliers(x, vis, solver.dist_lo, solver.dist_hi)
+    lo, hi = take_distance_ranges(positions[idx], missing[idx], solver.dist_lo, solver.dist_hi)
+    inl = remove_outliers(x, vis, lo, hi)
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
     cfg = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
-    g_rot, g_pos, inl = _raw_solve(solver, x, vis, reference, cfg, bf16)
+    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
     if calibrate:
         cfg = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy())
-        g_rot, g_pos, _ = _raw_solve(solver, x, vis, reference, cfg, bf16)
-    return TakePlan(reference, cfg, actor_skeleton(solver.skeleton, g_pos, solver.root_joint))
+        g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
+    return TakePlan(reference, cfg, actor_skeleton(solver.skeleton, g_pos, solver.root_joint), lo, hi)
 
 
 @dataclass
@@ -287,7 +388,7 @@ class SolvedChunk:
 
 def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
                  smooth_s: float = 0.1, bf16: bool = True, chunk_frames: int = 8192, progress: bool = False,
-                 max_gap_s: float = 0.1):
+                 max_gap_s: float = 0.1, refine: bool = True):
     """Yield :class:`SolvedChunk` over the take. Each chunk is solved with ``window`` frames of context on
     both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length."""
     from tqdm import tqdm
@@ -301,12 +402,19 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         lo, hi = max(0, s - pad), min(f, e + pad)
         x = torch.as_tensor(positions[lo:hi], dtype=torch.float32)
         vis = torch.as_tensor(~missing[lo:hi])
-        g_rot, g_pos, inl = _raw_solve(solver, x, vis, plan.reference, plan.config, bf16,
-                                       max_gap=int(round(max_gap_s * rate_hz)))
+        inl = remove_outliers(x, vis, plan.dist_lo, plan.dist_hi)
+        g_rot, g_pos = _raw_solve(solver, x, inl, plan.reference, plan.config, bf16,
+                                  max_gap=int(round(max_gap_s * rate_hz)))
         g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
         g_pos = savgol(g_pos, window, 2)
         keep = slice(s - lo, s - lo + (e - s))
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
+        if refine:
+            local, root_pos = refine_pose(plan.skeleton, solver.layout, plan.config, local, root_pos,
+                                          positions[s:e], inl[keep].numpy(), solver.root_joint)
+            lp = np.broadcast_to(plan.skeleton.offsets, gp.shape).copy()
+            lp[:, solver.root_joint] = root_pos
+            gr, gp = fk(local, lp, plan.skeleton.parents)
         bar.update(e - s)
         yield SolvedChunk(s, local, root_pos, gr, gp, inl[keep].numpy())
     bar.close()

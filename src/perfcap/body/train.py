@@ -28,6 +28,7 @@ from perfcap.anim.io import atomic_path
 from perfcap.body.data import Database, NoiseConfig, Stream, load_database, split_takes
 from perfcap.body.layout import read_layout
 from perfcap.body.model import ModelConfig, Solver
+from perfcap.body.synth import ConfigNoise, ProportionNoise
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 
@@ -56,6 +57,13 @@ class TrainConfig:
     val_batches: int = 8
     norm_batches: int = 64
     threads: int = 0  # torch threads per process, 0: leave as is
+    # Training distribution of actors and marker placements (see perfcap.body.synth); wider than the
+    # defaults makes the solver hold on other studios' placements and actors.
+    build_sigma: float = 0.10
+    segment_sigma_cm: float = 1.0
+    marker_sigma_cm: float = 1.0
+    height_sigma: float = 0.07
+    group_sigma: float = 0.04
 
     @staticmethod
     def load(path: str | os.PathLike) -> "TrainConfig":
@@ -80,7 +88,9 @@ def _resolve(path: str) -> Path:
 
 def make_stream(cfg: TrainConfig, db: Database, frames: np.ndarray, seed: int) -> Stream:
     layout = read_layout(_resolve(cfg.layout) if cfg.layout else None)
-    return Stream(db, layout, frames=frames, batch=cfg.batch, seed=seed, noise=NoiseConfig())
+    noise = NoiseConfig(config=ConfigNoise(cfg.build_sigma, cfg.segment_sigma_cm, cfg.marker_sigma_cm),
+                        proportions=ProportionNoise(cfg.height_sigma, cfg.group_sigma))
+    return Stream(db, layout, frames=frames, batch=cfg.batch, seed=seed, noise=noise)
 
 
 def solved_joints(db: Database) -> list[int]:
