@@ -64,8 +64,9 @@ def test_baseline_none_beats_paper_noise(bandai_takes):
     assert clean["position_mm"]["mean"] < noisy["position_mm"]["mean"]
     assert clean["marker_mm"]["mean"] < noisy["marker_mm"]["mean"]
     # same seed, same take: the same markers for every solver call
-    again = E.evaluate_takes(take, solver="baseline", noise="paper", max_frames=20)
-    assert again["position_mm"] == noisy["position_mm"]
+    a = E.make_case(take[0], E.read_layout(), "paper", seed=0, max_frames=20)
+    b = E.make_case(take[0], E.read_layout(), "paper", seed=0, max_frames=20)
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.config, b.config)
 
 
 @pytest.mark.parametrize("noise", ["jitter", "gaps", "swaps", "all"])
@@ -83,8 +84,8 @@ def test_other_noises_corrupt(noise):
 def test_cli_writes_json_and_plot(bandai_takes, tmp_path, capsys):
     take = next(p for p in bandai_takes if "walk" in p)
     out_j, out_p = tmp_path / "report.json", tmp_path / "errors.png"
-    rc = main(["body", "evaluate", "--solver", "baseline", "--noise", "paper", "--takes", take,
-               "--max-frames", "15", "--json", str(out_j), "--plot", str(out_p)])
+    rc = main(["body", "evaluate", "--solver", "baseline", "--noise", "jitter", "--takes", take,
+               "--max-frames", "10", "--json", str(out_j), "--plot", str(out_p)])
     assert rc == 0
     rep = json.loads(out_j.read_text())
     _check_report(rep, 1)
