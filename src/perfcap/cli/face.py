@@ -63,7 +63,8 @@ def _evaluate(a: argparse.Namespace) -> int:
     from perfcap.face.evaluate import evaluate, format_report
 
     rep = evaluate(a.video, a.labels, a.model, second_labels=a.second_labels, compare_model=a.compare_model,
-                   split=a.split, conditions=not a.no_conditions, threads=a.threads, smooth=a.smooth)
+                   split=a.split, conditions=not a.no_conditions, threads=a.threads, smooth=a.smooth,
+                   bf16=not a.no_bf16)
     print(format_report(rep))
     if a.json:
         from perfcap.anim.io import write_text_atomic
@@ -130,5 +131,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--no-conditions", action="store_true", help="skip the darker/blurred/... robustness runs")
     q.add_argument("--smooth", type=float, default=1.0)
     q.add_argument("--threads", type=int, default=1)
+    q.add_argument("--no-bf16", action="store_true", help="skip the bf16-inference comparison run")
     q.add_argument("--json", help="also write the report as JSON")
     q.set_defaults(func=_evaluate)

@@ -75,7 +75,7 @@ def run_tracker(tr: Tracker, frames: list[tuple[int, np.ndarray]], fps: float) -
 def evaluate(
     video: str | os.PathLike, labels: str | os.PathLike, model: str | os.PathLike,
     second_labels: str | os.PathLike | None = None, compare_model: str | os.PathLike | None = None,
-    split: str = "test", conditions: bool = True, threads: int = 1, smooth: float = 1.0,
+    split: str = "test", conditions: bool = True, threads: int = 1, smooth: float = 1.0, bf16: bool = True,
 ) -> dict:
     """All figures of the evaluation as a dict (see :func:`format_report`)."""
     info = video_info(video)
@@ -109,9 +109,10 @@ def evaluate(
     rep["still_frames"] = int(still.sum())
     rep["jitter"] = {"labels": jitter(gt, gt, still), "raw": jitter(raw, gt, still), "filtered": jitter(filt, gt, still)}
     rep["iod_px"] = float(np.nanmean(interocular(gt[have])))
-    tr16 = Tracker(model, threads=threads, smooth=smooth, bf16=True)
-    f16, _, fps16 = run_tracker(tr16, frames, info.fps)
-    rep["bf16_inference"] = {**score(f16), "fps": fps16}
+    if bf16:
+        tr16 = Tracker(model, threads=threads, smooth=smooth, bf16=True)
+        f16, _, fps16 = run_tracker(tr16, frames, info.fps)
+        rep["bf16_inference"] = {**score(f16), "fps": fps16}
     if second_labels:
         l2 = load_labels(second_labels)
         r2 = {int(f): r for r, f in enumerate(l2.frames)}
@@ -146,9 +147,11 @@ def format_report(rep: dict) -> str:
         f"jitter on {rep['still_frames']} still frames (frame-to-frame motion / IOD): labels "
         f"{rep['jitter']['labels']:.4f}, raw {rep['jitter']['raw']:.4f}, filtered {rep['jitter']['filtered']:.4f}",
         f"speed (crop + net + filter, frames in memory, {rep.get('threads', 1)} thread): {rep['fps_crop_net']:.0f} "
-        f"frames/s wall, {rep['fps_crop_net_cpu']:.0f} per CPU-second; "
-        f"bf16 inference: NME {rep['bf16_inference']['nme']:.4f} at {rep['bf16_inference']['fps']:.0f} frames/s",
+        f"frames/s wall, {rep['fps_crop_net_cpu']:.0f} per CPU-second",
     ]
+    if "bf16_inference" in rep:
+        lines[-1] += (f"; bf16 inference: NME {rep['bf16_inference']['nme']:.4f} at "
+                      f"{rep['bf16_inference']['fps']:.0f} frames/s")
     if "labeller_floor" in rep:
         lf = rep["labeller_floor"]
         lines.append(f"labeller floor (second labeller vs labels): NME {lf['nme']:.4f} (median {lf['nme_median']:.4f}) "
