@@ -1,0 +1,79 @@
+"""The solve pipeline with the shipped model on a real capture (CMU 85_02, a slice), and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from perfcap.anim.bvh import read_bvh
+from perfcap.anim.skeleton import fk
+from perfcap.body.c3d import MarkerTake, read_markers, write_markers
+from perfcap.body.solve import DEFAULT_MODEL, load_solver
+from perfcap.cli.main import main
+from perfcap.config import shared_path
+
+
+@pytest.fixture(scope="module")
+def cmu_slice(tmp_path_factory) -> tuple:
+    take = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
+    part = MarkerTake(take.names, take.positions[:240], take.missing[:240], take.rate_hz)
+    path = tmp_path_factory.mktemp("take") / "85_02_head.npz"
+    write_markers(path, part)
+    return path, part
+
+
+def test_shipped_model_solves_a_real_take(cmu_slice, tmp_path, capsys):
+    path, part = cmu_slice
+    out, report = tmp_path / "solved.bvh", tmp_path / "report.json"
+    assert main(["body", "solve", str(path), "-o", str(out), "--report", str(report)]) == 0
+    bvh = read_bvh(out)
+    assert bvh.num_frames == 240 and abs(bvh.fps - 120.0) < 1e-3
+    rot, pos = bvh.local_pose()
+    _, g = fk(rot, pos, bvh.skeleton.parents)
+    names = bvh.skeleton.names
+    head, toes = g[:, names.index("Head"), 1], g[:, [names.index("Toes_L"), names.index("Toes_R")], 1].min(1)
+    assert np.all(head - toes > 100)  # an upright person, Y up, cm
+    # bones keep their length over the take
+    lengths = np.linalg.norm(g[:, names.index("Hand_L")] - g[:, names.index("LowerArm_L")], axis=-1)
+    assert lengths.std() < 1e-3
+    rep = json.loads(report.read_text())
+    assert rep["frames"] == 240 and rep["used_fraction"] > 0.95
+    # markers re-synthesized from the solved skeleton sit near the observed ones
+    assert rep["marker_error_mm"]["median"] < 35.0
+
+
+def test_solver_model_file_is_the_shipped_one():
+    s = load_solver()
+    assert DEFAULT_MODEL.stat().st_size < 50e6
+    assert s.layout.num_markers == 41 and s.model.cfg.num_markers == 41
+
+
+def test_bad_inputs_are_one_clear_error(cmu_slice, tmp_path, capsys):
+    path, part = cmu_slice
+    bad = tmp_path / "garbage.c3d"
+    bad.write_bytes(b"not a c3d file at all" * 10)
+    assert main(["body", "solve", str(bad), "-o", str(tmp_path / "x.bvh")]) == 2
+    assert "garbage.c3d" in capsys.readouterr().err
+    # no label of the layout
+    other = MarkerTake([f"M{i}" for i in range(5)], np.zeros((10, 5, 3)), np.zeros((10, 5), bool), 120.0)
+    write_markers(tmp_path / "other.npz", other)
+    assert main(["body", "solve", str(tmp_path / "other.npz"), "-o", str(tmp_path / "x.bvh")]) == 2
+    assert "no marker label matches" in capsys.readouterr().err
+    # too few markers: only three labelled markers seen
+    few = MarkerTake(part.names, part.positions.copy(), np.ones_like(part.missing), part.rate_hz)
+    few.missing[:, :3] = False
+    write_markers(tmp_path / "few.npz", few)
+    assert main(["body", "solve", str(tmp_path / "few.npz"), "-o", str(tmp_path / "x.bvh")]) == 2
+    assert "too few" in capsys.readouterr().err
+    # NaN samples are treated as missing, not a crash
+    nan = MarkerTake(part.names, part.positions.copy(), part.missing.copy(), part.rate_hz)
+    nan.positions[::7, 5] = np.nan
+    write_markers(tmp_path / "nan.npz", nan)
+    assert main(["body", "solve", str(tmp_path / "nan.npz"), "-o", str(tmp_path / "nan.bvh")]) == 0
+    # never over the input
+    before = path.read_bytes()
+    assert main(["body", "solve", str(path), "-o", str(path)]) == 2
+    assert path.read_bytes() == before
+    assert not list(tmp_path.glob(".x.*"))  # no temp files left behind
