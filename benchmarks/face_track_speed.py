@@ -29,6 +29,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=480)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeat", type=int, default=2, help="best of this many runs (the CPU is shared)")
+    ap.add_argument("--bf16", action="store_true", help="also time bf16 autocast (slow at batch 1 here)")
     a = ap.parse_args()
     video = shared_path("data", "face", "franck.mp4")
     s0 = time_split(4800)["test"][0]
@@ -38,7 +39,7 @@ def main() -> None:
     n = sum(1 for _ in iter_frames(video, s0, s0 + a.frames))
     print(f"decode (PyAV, RGB, 360x288): {n / (time.perf_counter() - t):.0f} frames/s")
     print(f"cpu cores: {os.cpu_count()}, load average: {os.getloadavg()[0]:.1f} (shared machine)")
-    for bf16 in (False, True):
+    for bf16 in (False, True) if a.bf16 else (False,):
         for th in a.threads:
             tr = Tracker(a.model, threads=th, bf16=bf16)
             best, best_cpu = 0.0, 0.0
