@@ -51,12 +51,8 @@ def main() -> None:
     miss = np.tile(miss, (reps, 1))[:n]
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "take.bvh"
-        import perfcap.body.solve as S
-
-        if args.no_refine:
-            S.refine_pose = lambda skel, layout, config, local, root, *a, **k: (local, root)  # noqa: E731
         t0 = time.perf_counter()
-        rep = solve_to_bvh_file(solver, pos, miss, take.rate_hz, out)
+        rep = solve_to_bvh_file(solver, pos, miss, take.rate_hz, out, refine=not args.no_refine)
         dt = time.perf_counter() - t0
         size = out.stat().st_size / 1e6
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -44,6 +44,18 @@ def test_shipped_model_solves_a_real_take(cmu_slice, tmp_path, capsys):
     assert rep["marker_error_mm"]["median"] < 35.0
 
 
+def test_refinement_brings_markers_closer(cmu_slice, tmp_path):
+    path, _ = cmu_slice
+    med = {}
+    for flag in ([], ["--no-refine"]):
+        out, report = tmp_path / f"s{len(flag)}.bvh", tmp_path / f"r{len(flag)}.json"
+        assert main(["body", "solve", str(path), "-o", str(out), "--report", str(report), *flag]) == 0
+        assert read_bvh(out).num_frames == 240
+        med[bool(flag)] = json.loads(report.read_text())["marker_error_mm"]["median"]
+    # the network alone is in the right place; the fit to this actor's markers takes off a good part more
+    assert med[True] < 60.0 and med[False] < 0.8 * med[True]
+
+
 def test_solver_model_file_is_the_shipped_one():
     s = load_solver()
     assert DEFAULT_MODEL.stat().st_size < 50e6

@@ -201,12 +201,13 @@ def _jitter(solved: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 
 def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper", model_path=None, seed: int = 0,
                    max_frames: int | None = None, layout_path=None, proportions: bool = False,
-                   progress: bool = False, log=None, keep_errors: bool = False) -> dict:
+                   progress: bool = False, log=None, keep_errors: bool = False, refine: bool = True) -> dict:
     """Evaluate ``solver`` on BVH takes ``paths`` under ``noise``; returns the report dict (module docstring).
 
     ``model_path``: the neural model (default the shipped one); ``layout_path``: the baseline's layout
     (default: the model's layout where a model is loaded, else the default layout); ``max_frames``: solve
-    only the first frames of each take; ``proportions``: also sample actor proportions per take.
+    only the first frames of each take; ``proportions``: also sample actor proportions per take;
+    ``refine=False``: the neural solver without its marker-fit refinement (network and filter only).
     ``keep_errors``: add the raw error arrays under ``"_errors"`` (for the plot; not JSON).
     """
     if solver not in SOLVERS:
@@ -233,7 +234,8 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
         case = make_case(p, layout, noise, seed, max_frames, proportions, gaps)
         t0 = time.perf_counter()
         if loaded is not None:
-            sol = solve_markers(loaded, case.positions, case.missing, case.rate_hz, config=case.config)
+            sol = solve_markers(loaded, case.positions, case.missing, case.rate_hz, config=case.config,
+                                refine=refine)
         else:
             sol = solve_baseline(case.skeleton, layout, case.positions, case.missing, case.rate_hz,
                                  config=case.config, progress=progress)
@@ -257,6 +259,7 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
     report = {
         "solver": solver, "noise": noise, "seed": seed,
         "model": str(model_path or "models/body/solver.pt") if solver == "neural" else None,
+        "refine": refine if solver == "neural" else None,
         "layout": {"markers": layout.num_markers, "source": str(layout_path) if layout_path else
                    ("model" if solver == "neural" else "default")},
         "proportions": proportions, "num_takes": len(takes), "frames": frames,
@@ -362,6 +365,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-frames", type=int, help="solve only the first N frames of each take")
     p.add_argument("--proportions", action="store_true", help="also sample actor proportions per take")
+    p.add_argument("--no-refine", action="store_true", help="neural solver without the marker-fit refinement")
     p.add_argument("--json", help="write the report here")
     p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
 
@@ -383,13 +387,14 @@ def run(args: argparse.Namespace) -> int:
         raise PerfcapError("--max-frames must be at least 3")
     rep = evaluate_takes(paths, solver=args.solver, noise=args.noise, model_path=args.model, seed=args.seed,
                          max_frames=args.max_frames, layout_path=args.layout, proportions=args.proportions,
-                         log=lambda s: print(s, file=sys.stderr), keep_errors=True)
+                         refine=not args.no_refine, log=lambda s: print(s, file=sys.stderr), keep_errors=True)
     errors = rep.pop("_errors")
     if args.json:
         write_text_atomic(args.json, json.dumps(rep, indent=1) + "\n")
     if args.plot:
         plot_errors(errors["position_mm"], errors["orientation_deg"], args.plot,
-                    f"{args.solver} solver, noise '{args.noise}', {rep['num_takes']} takes, {rep['frames']} frames")
+                    f"{args.solver} solver{' (no refinement)' if args.no_refine else ''}, noise '{args.noise}', "
+                    f"{rep['num_takes']} takes, {rep['frames']} frames")
     p, r, m = rep["position_mm"], rep["orientation_deg"], rep["marker_mm"]
     print(f"{args.solver} / noise {args.noise}: {rep['num_takes']} takes, {rep['frames']} frames, "
           f"{rep['solve_frames_per_s']:.0f} frames/s")

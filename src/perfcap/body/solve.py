@@ -437,15 +437,17 @@ def _check_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray
 
 def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
                   config: np.ndarray | None = None, calibrate: bool | None = None, smooth_s: float = 0.1,
-                  bf16: bool = True, progress: bool = False) -> Solution:
+                  bf16: bool = True, progress: bool = False, refine: bool = True) -> Solution:
     """Solve a take. ``positions [F, M, 3]`` cm, Y up, in the layout's marker order; ``missing [F, M]``.
 
     ``config`` ``[M, K, 3]``: known marker offsets (default: the layout's mean, then calibrated on the
-    take unless ``calibrate=False``).
+    take unless ``calibrate=False``). ``refine=False`` skips the marker-fit refinement after the network
+    (the paper's pipeline alone: several times faster, less exact on this actor's markers).
     """
     positions, missing = _check_take(solver, positions, missing)
     plan = plan_take(solver, positions, missing, config, config is None if calibrate is None else calibrate, bf16)
-    chunks = list(solve_chunks(solver, positions, missing, rate_hz, plan, smooth_s, bf16, progress=progress))
+    chunks = list(solve_chunks(solver, positions, missing, rate_hz, plan, smooth_s, bf16, progress=progress,
+                               refine=refine))
     cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
     return Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
                     rate_hz, cat("inliers"))
@@ -500,7 +502,7 @@ class SolveReport:
 
 def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
                       out: str | os.PathLike, inputs: tuple = (), calibrate: bool = True, bf16: bool = True,
-                      progress: bool = False, keep_pose: bool = False) -> SolveReport:
+                      progress: bool = False, keep_pose: bool = False, refine: bool = True) -> SolveReport:
     """Solve a take straight into a BVH file, chunk by chunk (bounded memory for hour-long takes),
     written atomically; returns what was used and the marker reconstruction error."""
     from perfcap.anim.bvh import format_bvh
@@ -515,7 +517,8 @@ def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.n
     used, errs, poses = 0, [], []
     out = Path(out)
     with atomic_path(out, inputs) as tmp, open(tmp, "w") as fh:
-        for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress):
+        for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress,
+                                  refine=refine):
             lp = np.broadcast_to(skel.offsets, c.global_pos.shape).copy()
             lp[:, solver.root_joint] = c.root_pos
             part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
@@ -546,6 +549,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--up", choices=["x", "y", "z"], help="up axis of the take (default: from the file type)")
     p.add_argument("--no-calibrate", action="store_true", help="use the layout's mean marker offsets")
     p.add_argument("--fp32", action="store_true", help="run the network in float32 instead of bfloat16")
+    p.add_argument("--no-refine", action="store_true",
+                   help="skip the marker-fit refinement after the network (faster, less exact)")
     p.add_argument("--preview", help="also render the observed markers over the solved skeleton (.mp4 or .gif)")
     p.add_argument("--report", help="write a JSON report (marker reconstruction error, samples used)")
 
@@ -569,7 +574,7 @@ def run(args: argparse.Namespace) -> int:
             check_output(extra, [args.take, args.output])
     rep = solve_to_bvh_file(solver, positions, missing, take.rate_hz, args.output, inputs=(args.take,),
                             calibrate=not args.no_calibrate, bf16=not args.fp32, progress=True,
-                            keep_pose=bool(args.preview))
+                            keep_pose=bool(args.preview), refine=not args.no_refine)
     e = rep.summary()["marker_error_mm"]
     print(f"wrote {args.output}: {rep.frames} frames at {take.rate_hz:g} Hz, {rep.used * 100:.1f} % of marker "
           f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
