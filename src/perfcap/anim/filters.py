@@ -22,6 +22,18 @@ def savgol(x: np.ndarray, window: int = 9, order: int = 2) -> np.ndarray:
     return savgol_filter(x, w, order, axis=0, mode="interp")
 
 
+def interp_frames(x: np.ndarray, t_src: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+    """Linear interpolation along frames: ``x [len(t_src), ...]`` sampled at strictly increasing times ``t_src``,
+    evaluated at ``t_dst`` (held constant outside ``t_src``'s range); returns ``[len(t_dst), ...]``."""
+    t_src = np.asarray(t_src, dtype=float)
+    t_dst = np.clip(np.asarray(t_dst, dtype=float), t_src[0], t_src[-1])
+    if len(t_src) == 1:
+        return np.repeat(x[:1], len(t_dst), axis=0)
+    i = np.clip(np.searchsorted(t_src, t_dst, side="right") - 1, 0, len(t_src) - 2)
+    w = ((t_dst - t_src[i]) / (t_src[i + 1] - t_src[i])).reshape((-1,) + (1,) * (x.ndim - 1))
+    return (1.0 - w) * x[i] + w * x[i + 1]
+
+
 def smooth(x: np.ndarray, width: float) -> np.ndarray:
     """Gaussian smoothing along frames; ``width`` is the standard deviation in frames (0: identity)."""
     if width <= 0:

@@ -20,7 +20,7 @@ import torch
 
 from perfcap.anim import rotations as R
 from perfcap.anim.bvh import Bvh, pose_to_channels, write_bvh
-from perfcap.anim.filters import savgol
+from perfcap.anim.filters import interp_frames, savgol
 from perfcap.anim.skeleton import Skeleton, fk
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
@@ -241,7 +241,7 @@ def _rotvec_to_mat(v: torch.Tensor) -> torch.Tensor:
 def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
                 positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 30,
                 prior_rot: float = 30.0, prior_pos: float = 0.5, huber_cm: float = 2.0, gate_cm: float = 6.0,
-                smooth_frames: int = 9) -> tuple[np.ndarray, np.ndarray]:
+                smooth_frames: int = 5, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Fit the network's pose to the inlier markers, staying near it where markers say nothing.
 
     Minimizes, per frame, ``sum huber(|LBS(pose) - x|) + prior_rot |d_rot|^2 + prior_pos |d_root|^2`` over
@@ -252,14 +252,17 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
     left out: the network saw through
     the noise, and a marker it disagrees with that much is more likely a shifted or swapped one that
     outlier removal let through. The corrections are smoothed over ``smooth_frames`` (Savitzky-Golay)
-    so the fit adds no jitter. ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]``, ``positions [F, M, 3]``,
-    ``inliers [F, M]``.
+    so the fit adds no jitter. Because they are that smooth, they are fitted on every ``step``-th frame
+    only (and the last) and interpolated in between: a 120 Hz take fitted at 30 Hz costs a quarter.
+    ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]``, ``positions [F, M, 3]``, ``inliers [F, M]``.
     """
-    f = local_rot.shape[0]
-    r0 = torch.as_tensor(local_rot, dtype=torch.float32)
-    p0 = torch.as_tensor(root_pos, dtype=torch.float32)
-    target = torch.as_tensor(positions, dtype=torch.float32)
-    mask = torch.as_tensor(inliers, dtype=torch.float32)
+    n = local_rot.shape[0]
+    fit = np.unique(np.r_[np.arange(0, n, max(1, step)), n - 1])  # the frames the corrections are fitted on
+    f = len(fit)
+    r0 = torch.as_tensor(local_rot[fit], dtype=torch.float32)
+    p0 = torch.as_tensor(root_pos[fit], dtype=torch.float32)
+    target = torch.as_tensor(positions[fit], dtype=torch.float32)
+    mask = torch.as_tensor(inliers[fit], dtype=torch.float32)
     offsets = torch.as_tensor(skel.offsets, dtype=torch.float32)
     w = torch.as_tensor(layout.weights, dtype=torch.float32)
     cfg = torch.as_tensor(config, dtype=torch.float32)
@@ -291,10 +294,11 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
             loss.backward()
             opt.step()
     with torch.no_grad():
-        d_r = torch.as_tensor(savgol(d_rot.numpy(), smooth_frames, 2), dtype=torch.float32)
-        d_p = torch.as_tensor(savgol(d_pos.numpy(), smooth_frames, 2), dtype=torch.float32)
-        rot = (_rotvec_to_mat(d_r) @ r0).numpy().astype(np.float64)
-        return rot, (p0 + d_p * 10.0).numpy().astype(np.float64)
+        every = np.arange(n)
+        d_r = interp_frames(savgol(d_rot.numpy(), smooth_frames, 2), fit, every)
+        d_p = interp_frames(savgol(d_pos.numpy(), smooth_frames, 2), fit, every)
+        rot = _rotvec_to_mat(torch.as_tensor(d_r, dtype=torch.float32)).numpy() @ local_rot
+        return rot.astype(np.float64), root_pos + d_p * 10.0
 
 
 def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndarray, positions: np.ndarray,
@@ -388,9 +392,11 @@ class SolvedChunk:
 
 def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
                  smooth_s: float = 0.1, bf16: bool = True, chunk_frames: int = 8192, progress: bool = False,
-                 max_gap_s: float = 0.1, refine: bool = True):
+                 max_gap_s: float = 0.1, refine: bool = True, refine_hz: float = 30.0):
     """Yield :class:`SolvedChunk` over the take. Each chunk is solved with ``window`` frames of context on
-    both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length."""
+    both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length.
+    ``refine``: fit the pose to the markers after the network (:func:`refine_pose`), its corrections
+    fitted at about ``refine_hz``."""
     from tqdm import tqdm
 
     f = positions.shape[0]
@@ -411,7 +417,8 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
         if refine:
             local, root_pos = refine_pose(plan.skeleton, solver.layout, plan.config, local, root_pos,
-                                          positions[s:e], inl[keep].numpy(), solver.root_joint)
+                                          positions[s:e], inl[keep].numpy(), solver.root_joint,
+                                          step=max(1, int(round(rate_hz / refine_hz))))
             lp = np.broadcast_to(plan.skeleton.offsets, gp.shape).copy()
             lp[:, solver.root_joint] = root_pos
             gr, gp = fk(local, lp, plan.skeleton.parents)
