@@ -223,8 +223,10 @@ class _Renderer:
             handles.append(Line2D([], [], ls="none", marker="o", ms=5, mfc="none", color=COLOR_CLEAN,
                                   label="clean"))
         if data.corrupted is not None:
-            handles.append(Line2D([], [], ls="none", marker="o", ms=2.5, color=COLOR_CORRUPT, label="corrupted"))
-        if data.occluded is not None:
+            # without clean markers (a solved real take) the points are simply what was observed
+            label = "corrupted" if data.clean is not None else "observed"
+            handles.append(Line2D([], [], ls="none", marker="o", ms=2.5, color=COLOR_CORRUPT, label=label))
+        if data.occluded is not None and data.clean is not None:  # occluded ones are drawn at their clean place
             handles.append(Line2D([], [], ls="none", marker="s", ms=5, mfc="none", color=COLOR_OCCLUDED,
                                   label="occluded (at clean position)"))
         fig.legend(handles=handles, fontsize=6, loc="upper center", bbox_to_anchor=(0.5, 1 - 14 / h_px),

@@ -241,7 +241,7 @@ def _rotvec_to_mat(v: torch.Tensor) -> torch.Tensor:
 def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
                 positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 30,
                 prior_rot: float = 30.0, prior_pos: float = 0.5, huber_cm: float = 2.0, gate_cm: float = 6.0,
-                smooth_frames: int = 5, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                smooth_frames: int = 9, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Fit the network's pose to the inlier markers, staying near it where markers say nothing.
 
     Minimizes, per frame, ``sum huber(|LBS(pose) - x|) + prior_rot |d_rot|^2 + prior_pos |d_root|^2`` over
