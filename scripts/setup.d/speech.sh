@@ -7,7 +7,7 @@
 set -euo pipefail
 SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
 
-MAIN_PKGS=(espeak-ng libespeak-ng1 flite ffmpeg sox fortunes fortunes-es fortunes-br wamerican wspanish wportuguese)
+MAIN_PKGS=(espeak-ng libespeak-ng1 flite festival festvox-kallpc16k ffmpeg sox fortunes fortunes-es fortunes-br wamerican wspanish wportuguese)
 NONFREE_PKGS=(mbrola mbrola-us1 mbrola-us2 mbrola-us3 mbrola-en1 mbrola-es1 mbrola-es2 mbrola-mx2 mbrola-vz1
               mbrola-pt1 mbrola-br1 mbrola-br3 mbrola-br4)
 

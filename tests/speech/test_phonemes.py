@@ -37,3 +37,23 @@ def test_flite_psdur():
     assert [p.symbol for p in ph if p.symbol != "sil"][:4] == ["h", "ʌ", "l", "oʊ"] or "l" in [p.symbol for p in ph]
     parsed = phonemes.parse_flite_psdur("pau:0.1 hh:0.2 ah0:0.25 pau:0.4")
     assert [p.symbol for p in parsed] == ["sil", "h", "ʌ", "sil"]
+
+
+def test_festival_segments():
+    a, sr, ph = phonemes.festival_synth("Mama bought a map.")
+    assert abs(ph[-1].end - len(a) / sr) < 0.02  # segments cover the audio
+    assert all(p.end > p.start for p in ph)
+    spoken = [p.symbol for p in ph if p.symbol != "sil"]
+    assert spoken[:2] == ["m", "ɑ"] and spoken.count("m") == 3 and spoken[-1] == "p"
+    # the bilabials close the lips in the rule curves: mouthClose ~ jawOpen inside each m/p
+    from perfcap.speech import rules
+    from perfcap.speech.controls import CONTROLS
+
+    c = rules.curves_from_phones(ph, 100, len(a) / sr)
+    jaw, close = CONTROLS.index("jawOpen"), CONTROLS.index("mouthClose")
+    for p in ph:
+        if p.symbol in ("m", "p"):
+            k = int(round((p.start + p.end) / 2 * 100))
+            assert abs(c[k, jaw] - c[k, close]) < 0.1
+    parsed = phonemes.parse_festival_segs("EST_File Track\n#\n0.1 100 pau\n0.2 100 hh\n0.3 100 ax\n0.4 100 pau\n")
+    assert [(p.symbol, p.end) for p in parsed] == [("sil", 0.1), ("h", 0.2), ("ə", 0.3), ("sil", 0.4)]

@@ -90,6 +90,8 @@ def cmd_say(a) -> int:
         x, sr, phones = phonemes.espeak_synth(text, a.voice, a.rate)
     elif a.engine == "mbrola":
         x, sr, phones = phonemes.mbrola_synth(text, a.voice)
+    elif a.engine == "festival":
+        x, sr, phones = phonemes.festival_synth(text, a.voice if a.voice != "en-us" else "kal_diphone")
     else:
         x, sr, phones = phonemes.flite_synth(text, a.voice)
     c100 = rules.curves_from_phones(phones, FPS, len(x) / sr)
@@ -201,8 +203,9 @@ def register(subparsers) -> None:
     p.add_argument("text", help="text or a .txt file")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--wav", default=None, help="write the synthesized audio here")
-    p.add_argument("--engine", default="espeak", choices=["espeak", "mbrola", "flite"])
-    p.add_argument("--voice", default="en-us", help="espeak-ng voice (en-us+f3, es, pt-br), MBROLA (us1), flite (slt)")
+    p.add_argument("--engine", default="espeak", choices=["espeak", "mbrola", "flite", "festival"])
+    p.add_argument("--voice", default="en-us", help="espeak-ng voice (en-us+f3, es, pt-br), MBROLA (us1), flite (slt), "
+                   "festival (kal_diphone)")
     p.add_argument("--rate", type=int, default=175, help="espeak-ng words per minute")
     p.add_argument("--format", default=None, choices=["json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv"])
     p.add_argument("--names", default="arkit", choices=["arkit", "ict"])

@@ -6,10 +6,11 @@ Sources:
   audio position, plus the synthesized audio. Many languages and voice variants.
 - :func:`mbrola_synth`: espeak-ng writes an MBROLA ``.pho`` (exact durations), ``mbrola`` renders it.
 - :func:`flite_synth`: ``flite -psdur`` phone end times (English).
+- :func:`festival_synth`: festival's ``utt.save.segs`` segment end times (English, the kal diphone voice).
 - :func:`perfcap.speech.align.align` (pocketsphinx): forced alignment of a real recording.
 
 Symbols are normalised to a small IPA-based alphabet by :func:`normalise` (stress, length and tone marks
-stripped); ARPAbet (flite, CMUdict) and espeak/MBROLA SAMPA-like names go through tables to IPA.
+stripped); ARPAbet (flite, festival, CMUdict) and espeak/MBROLA SAMPA-like names go through tables to IPA.
 """
 
 from __future__ import annotations
@@ -328,6 +329,13 @@ def mbrola_synth(
 
 
 # --------------------------------------------------------------------------------------------- flite
+def _pad_to(phones: list[Phone], duration_s: float) -> list[Phone]:
+    """Close a phone list with silence up to the end of its audio (engines stop at the last segment)."""
+    if phones and phones[-1].end < duration_s:
+        phones.append(Phone(phones[-1].end, duration_s, "sil"))
+    return merge_silences(phones)
+
+
 def parse_flite_psdur(text: str) -> list[Phone]:
     """Parse ``flite -psdur`` output: ``phone:end_time`` tokens (seconds)."""
     phones: list[Phone] = []
@@ -360,7 +368,50 @@ def flite_synth(text: str, voice: str = "slt") -> tuple[np.ndarray, int, list[Ph
             raise PerfcapError(f"flite failed: {r.stderr.strip()[:200]}")
         audio, sr = sf.read(wf, dtype="float32")
     phones = parse_flite_psdur(r.stdout)
-    dur = len(audio) / sr
-    if phones and phones[-1].end < dur:
-        phones.append(Phone(phones[-1].end, dur, "sil"))
-    return audio, sr, merge_silences(phones)
+    return audio, sr, _pad_to(phones, len(audio) / sr)
+
+
+# --------------------------------------------------------------------------------------------- festival
+def parse_festival_segs(text: str) -> list[Phone]:
+    """Parse festival's ``utt.save.segs`` file: a header up to a ``#`` line, then ``end_time colour phone``
+    per segment (seconds, ARPAbet-like radio phones, ``pau`` for silence)."""
+    lines = text.splitlines()
+    if "#" in (ln.strip() for ln in lines):
+        lines = lines[[ln.strip() for ln in lines].index("#") + 1:]
+    phones: list[Phone] = []
+    t = 0.0
+    for line in lines:
+        parts = line.split()
+        if len(parts) < 3:
+            continue
+        try:
+            e = float(parts[0])
+        except ValueError:
+            continue
+        name = parts[-1]
+        phones.append(Phone(t, e, "sil" if name in ("pau", "h#", "#") else normalise(name.upper())))
+        t = e
+    return merge_silences(phones)
+
+
+def festival_synth(text: str, voice: str = "kal_diphone") -> tuple[np.ndarray, int, list[Phone]]:
+    """Synthesize English with festival (``festival --batch``) and return its segment timings."""
+    import soundfile as sf
+
+    if shutil.which("festival") is None:
+        raise PerfcapError("festival not installed (run scripts/setup.sh)")
+    if not re.fullmatch(r"[A-Za-z0-9_]+", voice):
+        raise PerfcapError(f"festival voice {voice!r}: expected a name such as kal_diphone")
+    quoted = text.replace("\\", " ").replace('"', "'")  # safe inside a Scheme string literal
+    with tempfile.TemporaryDirectory() as td:
+        wf, segs, scm = (os.path.join(td, n) for n in ("x.wav", "x.segs", "x.scm"))
+        with open(scm, "w") as fh:
+            fh.write(f'(voice_{voice})\n(set! utt (SynthText "{quoted}"))\n'
+                     f'(utt.save.wave utt "{wf}" \'riff)\n(utt.save.segs utt "{segs}")\n')
+        r = subprocess.run(["festival", "--batch", scm], capture_output=True, text=True, timeout=120)
+        if r.returncode != 0 or not (os.path.exists(wf) and os.path.exists(segs)):
+            raise PerfcapError(f"festival failed (voice {voice}): {(r.stderr or r.stdout).strip()[:200]}")
+        audio, sr = sf.read(wf, dtype="float32")
+        with open(segs) as fh:
+            phones = parse_festival_segs(fh.read())
+    return audio, sr, _pad_to(phones, len(audio) / sr)
