@@ -89,3 +89,40 @@ def test_bad_inputs_are_one_clear_error(cmu_slice, tmp_path, capsys):
     assert main(["body", "solve", str(path), "-o", str(path)]) == 2
     assert path.read_bytes() == before
     assert not list(tmp_path.glob(".x.*"))  # no temp files left behind
+
+
+def test_twist_restarts_recover_a_half_turned_forearm(bandai_takes):
+    """A forearm started half a turn off its roll: the local fit stays there, the restarts find it."""
+    from perfcap.anim import rotations as R
+    from perfcap.anim.bvh import read_bvh
+    from perfcap.body.solve import refine_pose, twist_restarts
+
+    solver = load_solver()
+    bvh = read_bvh(bandai_takes[0])
+    rot, pos = bvh.local_pose()
+    rot, pos = rot[:40], pos[:40]
+    skel, layout = bvh.skeleton, solver.layout.for_skeleton(bvh.skeleton.names)
+    g_rot, g_pos = fk(rot, pos, skel.parents)
+    from perfcap.body.synth import lbs_layout
+
+    markers = lbs_layout(g_rot, g_pos, layout)
+    seen = np.ones(markers.shape[:2], bool)
+    j, hand = skel.names.index("LowerArm_L"), skel.names.index("Hand_L")
+    axis = skel.offsets[hand] / np.linalg.norm(skel.offsets[hand])
+    start = rot.copy()
+    start[:, j] = rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.pi))
+    root = skel.names.index("Hips")
+    args = (skel, layout, layout.offsets, start, pos[:, root], markers, seen, root)
+
+    def forearm_error_deg(local):
+        return np.degrees(R.mat_angle(fk(local, pos, skel.parents)[0][:, j], g_rot[:, j]))
+
+    first = refine_pose(*args)
+    assert np.median(forearm_error_deg(first[0])) > 90  # the local fit stays in the wrong roll
+    fixed = twist_restarts(*args, refined=first)
+    assert np.median(forearm_error_deg(fixed[0])) < 10
+    # a forearm that is right is left alone
+    right = (skel, layout, layout.offsets, rot, pos[:, root], markers, seen, root)
+    ok = refine_pose(*right)
+    again = twist_restarts(*right, refined=ok)
+    assert np.array_equal(again[0], ok[0])

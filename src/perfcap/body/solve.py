@@ -301,6 +301,73 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
         return rot.astype(np.float64), root_pos + d_p * 10.0
 
 
+# Joints whose roll about their own bone the markers pin down only through the segment below (the
+# forearm: its one marker sits near the bone line, the wrist bar is on the hand). The network can get
+# that roll wrong by a half turn on poses far from the database, and the refinement, a local fit, then
+# stays in that minimum; restarts from other rolls find the fit the markers ask for.
+TWIST_JOINTS = ("LowerArm_L", "LowerArm_R")
+
+
+def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
+                   root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
+                   refined: tuple[np.ndarray, np.ndarray], trigger_cm: float = 3.0, min_fraction: float = 0.1,
+                   angles_deg: tuple[float, ...] = (90.0, 180.0, 270.0), hold_frames: int = 31,
+                   **refine_kw) -> tuple[np.ndarray, np.ndarray]:
+    """Retry the refinement from other rolls of each :data:`TWIST_JOINTS` joint where its segment's
+    markers stay off after the first fit (a mean residual above ``trigger_cm`` in at least
+    ``min_fraction`` of the chunk's frames).
+
+    ``local_rot``/``root_pos``: the start of the first fit; ``refined``: its result. Per frame the roll
+    whose fit leaves the segment's markers closest wins; the choice is median-filtered over
+    ``hold_frames`` so it switches only where a whole stretch of the take asks for it.
+    Returns the chosen (local_rot, root_pos).
+    """
+    from scipy.ndimage import median_filter
+
+    from perfcap.body.synth import lbs_layout
+
+    best_rot, best_pos = refined[0].copy(), refined[1].copy()
+    vis = np.asarray(inliers, bool)
+    for name in TWIST_JOINTS:
+        if name not in skel.names or len(skel.children(skel.names.index(name))) != 1:
+            continue
+        j = skel.names.index(name)
+        below = {j}
+        for k in range(j + 1, skel.num_joints):  # parents come before children
+            if skel.parents[k] in below:
+                below.add(k)
+        seg = np.nonzero(np.isin(layout.primary_joint(), sorted(below - {j})))[0]
+        if len(seg) == 0:
+            continue
+
+        def residual(rot, pos):
+            lp = np.broadcast_to(skel.offsets, pos.shape[:1] + skel.offsets.shape).copy()
+            lp[:, root_joint] = pos
+            g_rot, g_pos = fk(rot, lp, skel.parents)
+            err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[:, seg], axis=-1)
+            w = vis[:, seg]
+            return np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)  # [F] cm
+
+        res = [residual(best_rot, best_pos)]
+        seen = res[0][np.isfinite(res[0])]
+        if len(seen) == 0 or np.mean(seen > trigger_cm) < min_fraction:
+            continue
+        axis = skel.offsets[skel.children(j)[0]] / np.linalg.norm(skel.offsets[skel.children(j)[0]])
+        tries = [(best_rot, best_pos)]
+        for a in angles_deg:
+            start = best_rot.copy()
+            start[:, j] = local_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
+            tries.append(refine_pose(skel, layout, config, start, root_pos, positions, inliers, root_joint,
+                                     **refine_kw))
+            res.append(residual(*tries[-1]))
+        choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
+        choice = median_filter(choice, size=hold_frames, mode="nearest")
+        for c in np.unique(choice):
+            sel = choice == c
+            best_rot[sel], best_pos[sel] = tries[c][0][sel], tries[c][1][sel]
+    return best_rot, best_pos
+
+
 def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndarray, positions: np.ndarray,
                      inliers: np.ndarray, shrink: float = 0.25, max_cm: float = 6.0) -> np.ndarray:
     """This actor's marker offsets ``[M, K, 3]`` measured in the solved joints' frames.
@@ -416,9 +483,10 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         keep = slice(s - lo, s - lo + (e - s))
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
         if refine:
-            local, root_pos = refine_pose(plan.skeleton, solver.layout, plan.config, local, root_pos,
-                                          positions[s:e], inl[keep].numpy(), solver.root_joint,
-                                          step=max(1, int(round(rate_hz / refine_hz))))
+            args = (plan.skeleton, solver.layout, plan.config, local, root_pos, positions[s:e],
+                    inl[keep].numpy(), solver.root_joint)
+            step = max(1, int(round(rate_hz / refine_hz)))
+            local, root_pos = twist_restarts(*args, refined=refine_pose(*args, step=step), step=step)
             lp = np.broadcast_to(plan.skeleton.offsets, gp.shape).copy()
             lp[:, solver.root_joint] = root_pos
             gr, gp = fk(local, lp, plan.skeleton.parents)
