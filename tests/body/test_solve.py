@@ -119,10 +119,10 @@ def test_twist_restarts_recover_a_half_turned_forearm(bandai_takes):
 
     first = refine_pose(*args)
     assert np.median(forearm_error_deg(first[0])) > 90  # the local fit stays in the wrong roll
-    fixed = twist_restarts(*args, refined=first)
+    fixed = twist_restarts(skel, layout, layout.offsets, *first, markers, seen, root)
     assert np.median(forearm_error_deg(fixed[0])) < 10
     # a forearm that is right is left alone
     right = (skel, layout, layout.offsets, rot, pos[:, root], markers, seen, root)
     ok = refine_pose(*right)
-    again = twist_restarts(*right, refined=ok)
+    again = twist_restarts(skel, layout, layout.offsets, *ok, markers, seen, root)
     assert np.array_equal(again[0], ok[0])

@@ -310,15 +310,15 @@ TWIST_JOINTS = ("LowerArm_L", "LowerArm_R")
 
 def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
                    root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
-                   refined: tuple[np.ndarray, np.ndarray], trigger_cm: float = 3.0, min_fraction: float = 0.1,
+                   trigger_cm: float = 3.0, min_fraction: float = 0.1,
                    angles_deg: tuple[float, ...] = (90.0, 180.0, 270.0), hold_frames: int = 31,
                    **refine_kw) -> tuple[np.ndarray, np.ndarray]:
     """Retry the refinement from other rolls of each :data:`TWIST_JOINTS` joint where its segment's
     markers stay off after the first fit (a mean residual above ``trigger_cm`` in at least
     ``min_fraction`` of the chunk's frames).
 
-    ``local_rot``/``root_pos``: the start of the first fit; ``refined``: its result. Per frame the roll
-    whose fit leaves the segment's markers closest wins; the choice is median-filtered over
+    ``local_rot``/``root_pos``: the result of :func:`refine_pose` (same arguments as it takes). Per frame
+    the roll whose fit leaves the segment's markers closest wins; the choice is median-filtered over
     ``hold_frames`` so it switches only where a whole stretch of the take asks for it.
     Returns the chosen (local_rot, root_pos).
     """
@@ -326,7 +326,7 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
 
     from perfcap.body.synth import lbs_layout
 
-    best_rot, best_pos = refined[0].copy(), refined[1].copy()
+    best_rot, best_pos = local_rot.copy(), root_pos.copy()
     vis = np.asarray(inliers, bool)
     for name in TWIST_JOINTS:
         if name not in skel.names or len(skel.children(skel.names.index(name))) != 1:
@@ -356,8 +356,8 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
         tries = [(best_rot, best_pos)]
         for a in angles_deg:
             start = best_rot.copy()
-            start[:, j] = local_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
-            tries.append(refine_pose(skel, layout, config, start, root_pos, positions, inliers, root_joint,
+            start[:, j] = best_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
+            tries.append(refine_pose(skel, layout, config, start, best_pos, positions, inliers, root_joint,
                                      **refine_kw))
             res.append(residual(*tries[-1]))
         choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
@@ -483,10 +483,10 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         keep = slice(s - lo, s - lo + (e - s))
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
         if refine:
-            args = (plan.skeleton, solver.layout, plan.config, local, root_pos, positions[s:e],
-                    inl[keep].numpy(), solver.root_joint)
             step = max(1, int(round(rate_hz / refine_hz)))
-            local, root_pos = twist_restarts(*args, refined=refine_pose(*args, step=step), step=step)
+            for fit in (refine_pose, twist_restarts):
+                local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, positions[s:e],
+                                      inl[keep].numpy(), solver.root_joint, step=step)
             lp = np.broadcast_to(plan.skeleton.offsets, gp.shape).copy()
             lp[:, solver.root_joint] = root_pos
             gr, gp = fk(local, lp, plan.skeleton.parents)
