@@ -310,7 +310,7 @@ TWIST_JOINTS = ("LowerArm_L", "LowerArm_R")
 
 def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
                    root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
-                   trigger_cm: float = 3.0, min_fraction: float = 0.1,
+                   trigger_cm: float = 6.0, min_fraction: float = 0.1,
                    angles_deg: tuple[float, ...] = (90.0, 180.0, 270.0), hold_frames: int = 31,
                    **refine_kw) -> tuple[np.ndarray, np.ndarray]:
     """Retry the refinement from other rolls of each :data:`TWIST_JOINTS` joint where its segment's
