@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perfcap.anim.filters import interp_frames
 from perfcap.anim.io import write_text_atomic
 from perfcap.errors import PerfcapError
 
@@ -55,7 +56,7 @@ class Curves:
             return Curves(self.names, np.zeros((n, len(self.names))), fps, dict(self.metadata))
         t_new = np.arange(n) / fps
         t_old = np.arange(len(self.values)) / self.fps
-        v = np.stack([np.interp(t_new, t_old, self.values[:, i]) for i in range(len(self.names))], axis=1)
+        v = interp_frames(np.asarray(self.values, dtype=float), t_old, t_new)
         return Curves(self.names, v, fps, dict(self.metadata))
 
 

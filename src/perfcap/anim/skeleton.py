@@ -43,6 +43,14 @@ class Skeleton:
     def children(self, j: int) -> list[int]:
         return [int(c) for c in np.nonzero(self.parents == j)[0]]
 
+    def descendants(self, j: int) -> list[int]:
+        """``j`` and every joint below it, in skeleton order (parents come before their children)."""
+        below = {j}
+        for k in range(j + 1, self.num_joints):
+            if self.parents[k] in below:
+                below.add(k)
+        return sorted(below)
+
     def bone_lengths(self) -> np.ndarray:
         """``[joints]`` length of each joint's offset from its parent (0 for roots)."""
         return np.linalg.norm(self.offsets, axis=-1)

@@ -154,15 +154,7 @@ def make_case(path: str | Path, layout: Layout, noise: str, seed: int = 0, max_f
 
 def evaluated_joints(skel: Skeleton) -> list[int]:
     """The root joint (:func:`perfcap.body.baseline.root_joint_of`) and its descendants."""
-    root = root_joint_of(skel)
-    out = []
-    for j in range(skel.num_joints):
-        a = j
-        while a >= 0 and a != root:
-            a = skel.parents[a]
-        if a == root:
-            out.append(j)
-    return out
+    return skel.descendants(root_joint_of(skel))
 
 
 def second_difference_mm(pos_cm: np.ndarray) -> np.ndarray:

@@ -192,6 +192,14 @@ def actor_skeleton(template: Skeleton, global_pos: np.ndarray, root_joint: int) 
     return Skeleton(list(template.names), template.parents.copy(), offsets, dict(template.end_sites))
 
 
+def local_positions(offsets: np.ndarray, root_pos: np.ndarray, root_joint: int) -> np.ndarray:
+    """``[F, J, 3]`` local joint positions of a fixed-bone skeleton: its ``offsets [J, 3]`` in every frame,
+    the root joint's replaced by ``root_pos [F, 3]`` (cm)."""
+    lp = np.broadcast_to(offsets, root_pos.shape[:1] + offsets.shape).copy()
+    lp[:, root_joint] = root_pos
+    return lp
+
+
 def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_joint: int
        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Local rotations for a skeleton of fixed bone lengths that follows solved joints.
@@ -220,9 +228,7 @@ def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_join
     pr = parents[root_joint]
     root_pos = g_pos[:, root_joint] if pr < 0 else \
         np.einsum("fba,fb->fa", g_rot[:, pr], g_pos[:, root_joint] - g_pos[:, pr])
-    lp = np.broadcast_to(offsets, g_pos.shape).copy()
-    lp[:, root_joint] = root_pos
-    g_rot2, g_pos2 = fk(local, lp, parents)
+    g_rot2, g_pos2 = fk(local, local_positions(offsets, root_pos, root_joint), parents)
     return local, root_pos, g_rot2, g_pos2
 
 
@@ -332,18 +338,12 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
         if name not in skel.names or len(skel.children(skel.names.index(name))) != 1:
             continue
         j = skel.names.index(name)
-        below = {j}
-        for k in range(j + 1, skel.num_joints):  # parents come before children
-            if skel.parents[k] in below:
-                below.add(k)
-        seg = np.nonzero(np.isin(layout.primary_joint(), sorted(below - {j})))[0]
+        seg = np.nonzero(np.isin(layout.primary_joint(), skel.descendants(j)[1:]))[0]
         if len(seg) == 0:
             continue
 
         def residual(rot, pos):
-            lp = np.broadcast_to(skel.offsets, pos.shape[:1] + skel.offsets.shape).copy()
-            lp[:, root_joint] = pos
-            g_rot, g_pos = fk(rot, lp, skel.parents)
+            g_rot, g_pos = fk(rot, local_positions(skel.offsets, pos, root_joint), skel.parents)
             err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[:, seg], axis=-1)
             w = vis[:, seg]
             return np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)  # [F] cm
@@ -487,9 +487,8 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
             for fit in (refine_pose, twist_restarts):
                 local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, positions[s:e],
                                       inl[keep].numpy(), solver.root_joint, step=step)
-            lp = np.broadcast_to(plan.skeleton.offsets, gp.shape).copy()
-            lp[:, solver.root_joint] = root_pos
-            gr, gp = fk(local, lp, plan.skeleton.parents)
+            gr, gp = fk(local, local_positions(plan.skeleton.offsets, root_pos, solver.root_joint),
+                        plan.skeleton.parents)
         bar.update(e - s)
         yield SolvedChunk(s, local, root_pos, gr, gp, inl[keep].numpy())
     bar.close()
@@ -543,9 +542,7 @@ def solution_to_bvh(sol: Solution, root_joint: int) -> Bvh:
     skel.offsets[root_joint] = sol.root_pos[0]
     chans = bvh_layout(skel, root_joint)
     bvh = Bvh(skel, chans, np.zeros((sol.global_rot.shape[0], sum(len(c) for c in chans))), 1.0 / sol.rate_hz)
-    lp = np.broadcast_to(skel.offsets, sol.global_pos.shape).copy()
-    lp[:, root_joint] = sol.root_pos
-    bvh.motion = pose_to_channels(bvh, sol.local_rot, lp)
+    bvh.motion = pose_to_channels(bvh, sol.local_rot, local_positions(skel.offsets, sol.root_pos, root_joint))
     return bvh
 
 
@@ -593,11 +590,10 @@ def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.n
     out = Path(out)
     with atomic_path(out, inputs) as tmp, open(tmp, "w") as fh:
         for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress,
-                                  refine=refine):
-            lp = np.broadcast_to(skel.offsets, c.global_pos.shape).copy()
-            lp[:, solver.root_joint] = c.root_pos
+                              refine=refine):
             part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
-            part.motion = pose_to_channels(part, c.local_rot, lp)
+            part.motion = pose_to_channels(part, c.local_rot, local_positions(skel.offsets, c.root_pos,
+                                                                              solver.root_joint))
             if c.start == 0:
                 skel.offsets[solver.root_joint] = c.root_pos[0]
                 head = format_bvh(Bvh(skel, chans, part.motion[:0], 1.0 / rate_hz))

@@ -336,22 +336,27 @@ def _pad_to(phones: list[Phone], duration_s: float) -> list[Phone]:
     return merge_silences(phones)
 
 
-def parse_flite_psdur(text: str) -> list[Phone]:
-    """Parse ``flite -psdur`` output: ``phone:end_time`` tokens (seconds)."""
+def _phones_from_end_times(ends: list[tuple[str, float]]) -> list[Phone]:
+    """Phones from ``(ARPAbet-like name, end time s)`` pairs in order, as flite and festival report them
+    (``pau``/``h#``/``#`` are silence)."""
     phones: list[Phone] = []
     t = 0.0
-    for tok in text.split():
-        if ":" not in tok:
-            continue
-        name, _, end = tok.rpartition(":")
-        try:
-            e = float(end)
-        except ValueError:
-            continue
-        sym = "sil" if name in ("pau", "h#") else normalise(name.upper())
-        phones.append(Phone(t, e, sym))
+    for name, e in ends:
+        phones.append(Phone(t, e, "sil" if name in ("pau", "h#", "#") else normalise(name.upper())))
         t = e
     return merge_silences(phones)
+
+
+def parse_flite_psdur(text: str) -> list[Phone]:
+    """Parse ``flite -psdur`` output: ``phone:end_time`` tokens (seconds)."""
+    ends = []
+    for tok in text.split():
+        name, _, end = tok.rpartition(":")
+        try:
+            ends.append((name, float(end)))
+        except ValueError:
+            continue
+    return _phones_from_end_times([(n, e) for n, e in ends if n])
 
 
 def flite_synth(text: str, voice: str = "slt") -> tuple[np.ndarray, int, list[Phone]]:
@@ -375,23 +380,18 @@ def flite_synth(text: str, voice: str = "slt") -> tuple[np.ndarray, int, list[Ph
 def parse_festival_segs(text: str) -> list[Phone]:
     """Parse festival's ``utt.save.segs`` file: a header up to a ``#`` line, then ``end_time colour phone``
     per segment (seconds, ARPAbet-like radio phones, ``pau`` for silence)."""
-    lines = text.splitlines()
-    if "#" in (ln.strip() for ln in lines):
-        lines = lines[[ln.strip() for ln in lines].index("#") + 1:]
-    phones: list[Phone] = []
-    t = 0.0
-    for line in lines:
-        parts = line.split()
+    lines = [ln.strip() for ln in text.splitlines()]
+    if "#" in lines:
+        lines = lines[lines.index("#") + 1:]
+    ends = []
+    for parts in (ln.split() for ln in lines):
         if len(parts) < 3:
             continue
         try:
-            e = float(parts[0])
+            ends.append((parts[-1], float(parts[0])))
         except ValueError:
             continue
-        name = parts[-1]
-        phones.append(Phone(t, e, "sil" if name in ("pau", "h#", "#") else normalise(name.upper())))
-        t = e
-    return merge_silences(phones)
+    return _phones_from_end_times(ends)
 
 
 def festival_synth(text: str, voice: str = "kal_diphone") -> tuple[np.ndarray, int, list[Phone]]:
