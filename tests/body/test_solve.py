@@ -95,7 +95,7 @@ def test_twist_restarts_recover_a_half_turned_forearm(bandai_takes):
     """A forearm started half a turn off its roll: the local fit stays there, the restarts find it."""
     from perfcap.anim import rotations as R
     from perfcap.anim.bvh import read_bvh
-    from perfcap.body.solve import refine_pose, twist_restarts
+    from perfcap.body.refine import refine_pose, twist_restarts
 
     solver = load_solver()
     bvh = read_bvh(bandai_takes[0])

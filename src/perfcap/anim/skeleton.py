@@ -79,6 +79,14 @@ def fk(local_rot, local_pos, parents: np.ndarray):
     return _stack(g_rot, -3), _stack(g_pos, -2)
 
 
+def local_positions(offsets: np.ndarray, root_pos: np.ndarray, root_joint: int) -> np.ndarray:
+    """``[F, J, 3]`` local joint positions of a fixed-bone skeleton: its ``offsets [J, 3]`` in every frame,
+    the root joint's replaced by ``root_pos [F, 3]`` (cm)."""
+    lp = np.broadcast_to(offsets, root_pos.shape[:1] + offsets.shape).copy()
+    lp[:, root_joint] = root_pos
+    return lp
+
+
 def global_to_local(global_rot, global_pos, parents: np.ndarray):
     """Inverse of :func:`fk`: local rotations and positions from global ones (numpy or torch)."""
     tr = (lambda m: m.transpose(-1, -2)) if isinstance(global_rot, torch.Tensor) else (lambda m: np.swapaxes(m, -1, -2))

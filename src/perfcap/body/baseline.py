@@ -37,6 +37,7 @@ from scipy.optimize import least_squares
 from perfcap.anim.skeleton import Skeleton, fk
 from perfcap.body.frame import TORSO_MARKERS, kabsch
 from perfcap.body.layout import Layout
+from perfcap.body.refine import solved_joints
 from perfcap.body.synth import lbs
 from perfcap.errors import PerfcapError
 
@@ -310,15 +311,8 @@ def solve_baseline(
     root = root_joint_of(skeleton)
 
     # Joints with rotation parameters: every ancestor-or-self (at or below the root) of a marker's joint.
-    anc_full = np.zeros((n_joints, n_joints), dtype=bool)  # [j, a]: a is an ancestor-or-self of j
-    for j in range(n_joints):
-        a = j
-        while a >= 0:
-            anc_full[j, a] = True
-            a = skeleton.parents[a]
-    used = np.unique(layout.joints[layout.weights > 0])
-    solved = np.array([a for a in range(n_joints) if anc_full[used, a].any() and anc_full[a, root]], dtype=np.int64)
-    problem = _FrameProblem(skeleton, layout, config, root, solved, anc_full[:, solved].astype(np.float64),
+    solved, anc = solved_joints(skeleton, layout, root)
+    problem = _FrameProblem(skeleton, layout, config, root, solved, anc.astype(np.float64),
                             damping_cm_per_rad, damping_root)
 
     local_rot = np.broadcast_to(np.eye(3), (n_frames, n_joints, 3, 3)).copy()

@@ -21,10 +21,11 @@ import torch
 from perfcap.anim import rotations as R
 from perfcap.anim.bvh import Bvh, pose_to_channels, write_bvh
 from perfcap.anim.filters import interp_frames, savgol
-from perfcap.anim.skeleton import Skeleton, fk
+from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
+from perfcap.body.refine import refine_pose, twist_restarts
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 
@@ -86,6 +87,34 @@ def remove_outliers(positions: torch.Tensor, visible: torch.Tensor, lo: np.ndarr
     out = [drop_violators(positions[s:s + chunk], visible[s:s + chunk], lo_t, hi_t)
            for s in range(0, positions.shape[0], chunk)]
     return torch.cat(out)
+
+
+def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.ndarray | None = None,
+                      radius: int = 3, threshold_cm: float = 8.0) -> np.ndarray:
+    """Samples that no straight line through two visible neighbours in time comes near: ``[n, M]`` bool.
+
+    For each frame of ``frames`` (default: all) and marker, every pair of its visible samples within
+    ``radius`` frames predicts it by linear inter- or extrapolation; a sample farther than
+    ``threshold_cm`` from the best prediction is an outlier. A ghost or a shifted marker jumps away
+    from its own track for a frame, which the pairwise distance test misses when the marker's few
+    neighbours on the body (a hand's two) are occluded. The best of many pairs is robust to neighbours
+    that are themselves shifted, and at 30 Hz a real hand's acceleration stays under 2 cm of
+    prediction error in 99 % of samples. A sample with no visible pair around it is kept.
+    ``positions [F, M, 3]`` cm, ``visible [F, M]`` bool.
+    """
+    f = positions.shape[0]
+    t = np.arange(f) if frames is None else np.asarray(frames)
+    best = np.full((len(t), positions.shape[1]), np.inf)
+    offsets = [k for k in range(-radius, radius + 1) if k]
+    for i, a in enumerate(offsets):
+        ia = np.clip(t + a, 0, f - 1)
+        ok_a = visible[ia] & ((t + a >= 0) & (t + a < f))[:, None]
+        for b in offsets[i + 1:]:
+            ib = np.clip(t + b, 0, f - 1)
+            ok = ok_a & visible[ib] & ((t + b >= 0) & (t + b < f))[:, None]
+            pred = positions[ia] + (positions[ib] - positions[ia]) * (-a / (b - a))
+            best = np.where(ok, np.minimum(best, np.linalg.norm(positions[t] - pred, axis=-1)), best)
+    return visible[t] & np.isfinite(best) & (best > threshold_cm)
 
 
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -192,14 +221,6 @@ def actor_skeleton(template: Skeleton, global_pos: np.ndarray, root_joint: int) 
     return Skeleton(list(template.names), template.parents.copy(), offsets, dict(template.end_sites))
 
 
-def local_positions(offsets: np.ndarray, root_pos: np.ndarray, root_joint: int) -> np.ndarray:
-    """``[F, J, 3]`` local joint positions of a fixed-bone skeleton: its ``offsets [J, 3]`` in every frame,
-    the root joint's replaced by ``root_pos [F, 3]`` (cm)."""
-    lp = np.broadcast_to(offsets, root_pos.shape[:1] + offsets.shape).copy()
-    lp[:, root_joint] = root_pos
-    return lp
-
-
 def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_joint: int
        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Local rotations for a skeleton of fixed bone lengths that follows solved joints.
@@ -230,142 +251,6 @@ def ik(skel: Skeleton, global_rot: np.ndarray, global_pos: np.ndarray, root_join
         np.einsum("fba,fb->fa", g_rot[:, pr], g_pos[:, root_joint] - g_pos[:, pr])
     g_rot2, g_pos2 = fk(local, local_positions(offsets, root_pos, root_joint), parents)
     return local, root_pos, g_rot2, g_pos2
-
-
-def _rotvec_to_mat(v: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors ``[..., 3]`` to matrices, smooth through zero (for gradients at the identity)."""
-    theta2 = (v * v).sum(-1, keepdim=True)[..., None]
-    theta = torch.sqrt(theta2 + 1e-12)
-    x, y, z = v.unbind(-1)
-    zero = torch.zeros_like(x)
-    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(v.shape[:-1] + (3, 3))
-    a = torch.sin(theta) / theta
-    b = (1 - torch.cos(theta)) / (theta2 + 1e-12)
-    return torch.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
-
-
-def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
-                positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 30,
-                prior_rot: float = 30.0, prior_pos: float = 0.5, huber_cm: float = 2.0, gate_cm: float = 6.0,
-                smooth_frames: int = 9, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Fit the network's pose to the inlier markers, staying near it where markers say nothing.
-
-    Minimizes, per frame, ``sum huber(|LBS(pose) - x|) + prior_rot |d_rot|^2 + prior_pos |d_root|^2`` over
-    small rotation-vector corrections ``d_rot`` of every local rotation and a root translation
-    correction (cm). The network gives a robust start and fills in what is occluded; the fit removes
-    the last centimetres the network cannot see (this actor's exact proportions and marker placement).
-    Markers farther than ``gate_cm`` (or 3 times their typical residual) from the network's pose are
-    left out: the network saw through
-    the noise, and a marker it disagrees with that much is more likely a shifted or swapped one that
-    outlier removal let through. The corrections are smoothed over ``smooth_frames`` (Savitzky-Golay)
-    so the fit adds no jitter. Because they are that smooth, they are fitted on every ``step``-th frame
-    only (and the last) and interpolated in between: a 120 Hz take fitted at 30 Hz costs a quarter.
-    ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]``, ``positions [F, M, 3]``, ``inliers [F, M]``.
-    """
-    n = local_rot.shape[0]
-    fit = np.unique(np.r_[np.arange(0, n, max(1, step)), n - 1])  # the frames the corrections are fitted on
-    f = len(fit)
-    r0 = torch.as_tensor(local_rot[fit], dtype=torch.float32)
-    p0 = torch.as_tensor(root_pos[fit], dtype=torch.float32)
-    target = torch.as_tensor(positions[fit], dtype=torch.float32)
-    mask = torch.as_tensor(inliers[fit], dtype=torch.float32)
-    offsets = torch.as_tensor(skel.offsets, dtype=torch.float32)
-    w = torch.as_tensor(layout.weights, dtype=torch.float32)
-    cfg = torch.as_tensor(config, dtype=torch.float32)
-    d_rot = torch.zeros(f, skel.num_joints, 3, requires_grad=True)
-    d_pos = torch.zeros(f, 3, requires_grad=True)
-    opt = torch.optim.Adam([d_rot, d_pos], lr=0.03)
-    from perfcap.body.synth import lbs
-
-    def pose(d_r, d_p):
-        lp = offsets.expand(f, -1, -1).clone()
-        lp[:, root_joint] = p0 + d_p * 10.0  # d_pos in decimetres: one learning rate fits both
-        return fk(_rotvec_to_mat(d_r) @ r0, lp, skel.parents)
-
-    with torch.no_grad():
-        g_rot, g_pos = pose(d_rot, d_pos)
-        res0 = (lbs(g_rot, g_pos, layout.joints, w, cfg) - target).norm(dim=-1)
-        # Per marker, the gate widens to 3x its typical residual: a marker this actor wears elsewhere
-        # than the layout says is off in every frame and still informative; a shifted one is off alone.
-        typical = torch.stack([res0[mask[:, m] > 0, m].median() if bool((mask[:, m] > 0).any()) else
-                               torch.tensor(0.0) for m in range(res0.shape[1])])
-        mask = mask * (res0 < torch.clamp(3.0 * typical, min=gate_cm)).float()
-    with torch.enable_grad():
-        for _ in range(iters):
-            g_rot, g_pos = pose(d_rot, d_pos)
-            res = (lbs(g_rot, g_pos, layout.joints, w, cfg) - target).norm(dim=-1)
-            data = torch.where(res < huber_cm, 0.5 * res ** 2, huber_cm * (res - 0.5 * huber_cm)) * mask
-            loss = data.sum() + prior_rot * (d_rot ** 2).sum() + prior_pos * ((d_pos * 10.0) ** 2).sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    with torch.no_grad():
-        every = np.arange(n)
-        d_r = interp_frames(savgol(d_rot.numpy(), smooth_frames, 2), fit, every)
-        d_p = interp_frames(savgol(d_pos.numpy(), smooth_frames, 2), fit, every)
-        rot = _rotvec_to_mat(torch.as_tensor(d_r, dtype=torch.float32)).numpy() @ local_rot
-        return rot.astype(np.float64), root_pos + d_p * 10.0
-
-
-# Joints whose roll about their own bone the markers pin down only through the segment below (the
-# forearm: its one marker sits near the bone line, the wrist bar is on the hand). The network can get
-# that roll wrong by a half turn on poses far from the database, and the refinement, a local fit, then
-# stays in that minimum; restarts from other rolls find the fit the markers ask for.
-TWIST_JOINTS = ("LowerArm_L", "LowerArm_R")
-
-
-def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
-                   root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
-                   trigger_cm: float = 6.0, min_fraction: float = 0.1,
-                   angles_deg: tuple[float, ...] = (90.0, 180.0, 270.0), hold_frames: int = 31,
-                   **refine_kw) -> tuple[np.ndarray, np.ndarray]:
-    """Retry the refinement from other rolls of each :data:`TWIST_JOINTS` joint where its segment's
-    markers stay off after the first fit (a mean residual above ``trigger_cm`` in at least
-    ``min_fraction`` of the chunk's frames).
-
-    ``local_rot``/``root_pos``: the result of :func:`refine_pose` (same arguments as it takes). Per frame
-    the roll whose fit leaves the segment's markers closest wins; the choice is median-filtered over
-    ``hold_frames`` so it switches only where a whole stretch of the take asks for it.
-    Returns the chosen (local_rot, root_pos).
-    """
-    from scipy.ndimage import median_filter
-
-    from perfcap.body.synth import lbs_layout
-
-    best_rot, best_pos = local_rot.copy(), root_pos.copy()
-    vis = np.asarray(inliers, bool)
-    for name in TWIST_JOINTS:
-        if name not in skel.names or len(skel.children(skel.names.index(name))) != 1:
-            continue
-        j = skel.names.index(name)
-        seg = np.nonzero(np.isin(layout.primary_joint(), skel.descendants(j)[1:]))[0]
-        if len(seg) == 0:
-            continue
-
-        def residual(rot, pos):
-            g_rot, g_pos = fk(rot, local_positions(skel.offsets, pos, root_joint), skel.parents)
-            err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[:, seg], axis=-1)
-            w = vis[:, seg]
-            return np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)  # [F] cm
-
-        res = [residual(best_rot, best_pos)]
-        seen = res[0][np.isfinite(res[0])]
-        if len(seen) == 0 or np.mean(seen > trigger_cm) < min_fraction:
-            continue
-        axis = skel.offsets[skel.children(j)[0]] / np.linalg.norm(skel.offsets[skel.children(j)[0]])
-        tries = [(best_rot, best_pos)]
-        for a in angles_deg:
-            start = best_rot.copy()
-            start[:, j] = best_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
-            tries.append(refine_pose(skel, layout, config, start, best_pos, positions, inliers, root_joint,
-                                     **refine_kw))
-            res.append(residual(*tries[-1]))
-        choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
-        choice = median_filter(choice, size=hold_frames, mode="nearest")
-        for c in np.unique(choice):
-            sel = choice == c
-            best_rot[sel], best_pos[sel] = tries[c][0][sel], tries[c][1][sel]
-    return best_rot, best_pos
 
 
 def calibrate_config(layout: Layout, global_rot: np.ndarray, global_pos: np.ndarray, positions: np.ndarray,
@@ -436,6 +321,7 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
     vis = torch.as_tensor(~missing[idx])
     torso = solver.layout.indices(list(TORSO_MARKERS))
+    vis &= torch.as_tensor(~temporal_outliers(positions, ~missing, idx))
     lo, hi = take_distance_ranges(positions[idx], missing[idx], solver.dist_lo, solver.dist_hi)
     inl = remove_outliers(x, vis, lo, hi)
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
@@ -474,7 +360,7 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         e = min(f, s + chunk_frames)
         lo, hi = max(0, s - pad), min(f, e + pad)
         x = torch.as_tensor(positions[lo:hi], dtype=torch.float32)
-        vis = torch.as_tensor(~missing[lo:hi])
+        vis = torch.as_tensor(~missing[lo:hi] & ~temporal_outliers(positions, ~missing, np.arange(lo, hi)))
         inl = remove_outliers(x, vis, plan.dist_lo, plan.dist_hi)
         g_rot, g_pos = _raw_solve(solver, x, inl, plan.reference, plan.config, bf16,
                                   max_gap=int(round(max_gap_s * rate_hz)))
