@@ -74,15 +74,16 @@ def solved_joints(skel: Skeleton, layout: Layout, root_joint: int) -> tuple[np.n
 
 def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
                 positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 5,
-                prior_rot: float = 1.0, prior_pos: float = 0.5, huber_cm: float = 2.0, gate_cm: float = 6.0,
+                prior_rot: float = 1.0, prior_pos: float = 0.5, huber_cm: float = 2.0,
                 smooth_frames: int = 9, step: int = 1, ref_frames: int = 7, jump_deg: float = 10.0,
                 block: int = 1024, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fit the network's pose to the inlier markers (module docstring), staying near it where markers
     say nothing.
 
-    Markers farther than ``gate_cm`` (or 3 times their typical residual) from the network's pose are
-    left out: the network saw through the noise, and a marker it disagrees with that much is more
-    likely a shifted or swapped one that outlier removal let through. The corrections are smoothed
+    ``inliers`` may be weights in [0, 1] (a filled gap counts less than a seen marker). No marker is
+    gated on its distance from the network's pose: shifted markers are gone by then (temporal and
+    pairwise outlier removal), the Huber loss bounds what a remaining one can pull, and where the
+    network is wrong by a half turn the markers far from it are exactly the ones to follow. The corrections are smoothed
     over ``smooth_frames`` (Savitzky-Golay) so the fit adds no jitter; because they are that smooth,
     they are fitted on every ``step``-th frame only (and the last) and interpolated in between: a
     120 Hz take fitted at 30 Hz costs a quarter. ``iters`` Levenberg-Marquardt iterations, on blocks of
@@ -138,13 +139,6 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
         return data + prior_rot * ((theta - theta_c) ** 2).sum((-1, -2)) + prior_pos * ((t - t_c) ** 2).sum(-1)
 
     with torch.no_grad():
-        _, _, _, x0, _ = pose(torch.zeros(len(fit), s, 3, dtype=dt), torch.zeros(len(fit), 3, dtype=dt), r0, p0)
-        res0 = (x0 - target).norm(dim=-1)
-        # Per marker, the gate widens to 3x its typical residual: a marker this actor wears elsewhere
-        # than the layout says is off in every frame and still informative; a shifted one is off alone.
-        typical = torch.stack([res0[mask[:, k] > 0, k].median() if bool((mask[:, k] > 0).any()) else
-                               torch.tensor(0.0) for k in range(m)])
-        mask = mask * (res0 < torch.clamp(3.0 * typical, min=gate_cm)).to(dt)
         def lm(rows: torch.Tensor, theta: torch.Tensor, t: torch.Tensor):
             """Levenberg-Marquardt on fit frames ``rows``, from and with the prior centred on
             ``theta [f, S, 3]``, ``t [f, 3]``; returns them fitted."""

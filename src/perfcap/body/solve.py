@@ -117,6 +117,26 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     return visible[t] & np.isfinite(best) & (best > threshold_cm)
 
 
+def fill_gaps(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """Short gaps of each marker filled by linear interpolation between its inlier samples on either side.
+
+    ``positions [F, M, 3]`` cm, ``inliers [F, M]`` bool; a run of at most ``max_gap`` frames without an
+    inlier sample, with one on both sides, is filled (no extrapolation at the ends). Returns the
+    positions with the gaps filled and the filled samples ``[F, M]`` bool. The network given a marker
+    missing for a frame guesses from the rest of the body, which is a guess where a limb has lost most
+    of its markers; the marker's own track either side of a short gap knows better.
+    """
+    f = positions.shape[0]
+    t = np.arange(f)[:, None]
+    prev = np.maximum.accumulate(np.where(inliers, t, -1), axis=0)  # [F, M] last inlier at or before t
+    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(inliers, t, f), 0), axis=0), 0)  # first at or after
+    fill = ~inliers & (prev >= 0) & (nxt < f) & (nxt - prev - 1 <= max_gap)
+    cols = np.arange(positions.shape[1])[None]
+    p0, p1 = positions[np.clip(prev, 0, f - 1), cols], positions[np.clip(nxt, 0, f - 1), cols]
+    a = ((t - prev) / np.maximum(nxt - prev, 1))[..., None]
+    return np.where(fill[..., None], p0 + (p1 - p0) * a, positions), fill
+
+
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                          min_frames: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """Distance ranges ``[M, M]`` (cm) widened for this take: each pair's training range, united with the
@@ -345,11 +365,15 @@ class SolvedChunk:
 
 def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
                  smooth_s: float = 0.1, bf16: bool = True, chunk_frames: int = 8192, progress: bool = False,
-                 max_gap_s: float = 0.1, refine: bool = True, refine_hz: float = 30.0):
+                 max_gap_s: float = 0.1, refine: bool = True, refine_hz: float = 30.0, fill_weight: float = 0.3):
     """Yield :class:`SolvedChunk` over the take. Each chunk is solved with ``window`` frames of context on
     both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length.
-    ``refine``: fit the pose to the markers after the network (:func:`refine_pose`), its corrections
-    fitted at about ``refine_hz``."""
+
+    Per chunk: temporal and pairwise outlier removal, gaps up to ``max_gap_s`` filled
+    (:func:`fill_gaps`), network, Savitzky-Golay, SVD, IK. ``refine``: then fit the pose to the markers
+    (:func:`perfcap.body.refine.refine_pose`, corrections fitted at about ``refine_hz``), the filled
+    samples weighted ``fill_weight`` (interpolated, so less sure than a seen marker, but where a hand
+    has lost its markers for a frame they are all the fit has), and forearm twist restarts."""
     from tqdm import tqdm
 
     f = positions.shape[0]
@@ -362,8 +386,10 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         x = torch.as_tensor(positions[lo:hi], dtype=torch.float32)
         vis = torch.as_tensor(~missing[lo:hi] & ~temporal_outliers(positions, ~missing, np.arange(lo, hi)))
         inl = remove_outliers(x, vis, plan.dist_lo, plan.dist_hi)
-        g_rot, g_pos = _raw_solve(solver, x, inl, plan.reference, plan.config, bf16,
-                                  max_gap=int(round(max_gap_s * rate_hz)))
+        max_gap = int(round(max_gap_s * rate_hz))
+        x_filled, filled = fill_gaps(x.numpy(), inl.numpy(), max_gap)
+        g_rot, g_pos = _raw_solve(solver, torch.as_tensor(x_filled, dtype=torch.float32),
+                                  inl | torch.as_tensor(filled), plan.reference, plan.config, bf16, max_gap=max_gap)
         g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
         g_pos = savgol(g_pos, window, 2)
         keep = slice(s - lo, s - lo + (e - s))
@@ -371,8 +397,8 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         if refine:
             step = max(1, int(round(rate_hz / refine_hz)))
             for fit in (refine_pose, twist_restarts):
-                local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, positions[s:e],
-                                      inl[keep].numpy(), solver.root_joint, step=step)
+                local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, x_filled[keep],
+                                      np.where(inl.numpy(), 1.0, fill_weight * filled)[keep], solver.root_joint, step=step)
             gr, gp = fk(local, local_positions(plan.skeleton.offsets, root_pos, solver.root_joint),
                         plan.skeleton.parents)
         bar.update(e - s)
