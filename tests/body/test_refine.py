@@ -105,21 +105,11 @@ def test_an_ambiguous_frame_follows_its_neighbours(take):
     assert hand_error_deg(alone[0])[30] > 15.0  # without the neighbours, the frame stays off
 
 
-def test_twist_restarts_recover_a_half_turned_forearm(bandai_takes):
+def test_twist_restarts_recover_a_half_turned_forearm(take):
     """A forearm started half a turn off its roll: the local fit stays there, the restarts find it."""
-    from perfcap.anim import rotations as R
-    from perfcap.anim.bvh import read_bvh
-    from perfcap.body.refine import refine_pose, twist_restarts
-
-    solver = load_solver()
-    bvh = read_bvh(bandai_takes[0])
-    rot, pos = bvh.local_pose()
-    rot, pos = rot[:40], pos[:40]
-    skel, layout = bvh.skeleton, solver.layout.for_skeleton(bvh.skeleton.names)
-    g_rot, g_pos = fk(rot, pos, skel.parents)
-    from perfcap.body.synth import lbs_layout
-
-    markers = lbs_layout(g_rot, g_pos, layout)
+    skel, layout, rot, pos, markers = take
+    rot, pos, markers = rot[:40], pos[:40], markers[:40]
+    g_rot = fk(rot, pos, skel.parents)[0]
     seen = np.ones(markers.shape[:2], bool)
     j, hand = skel.names.index("LowerArm_L"), skel.names.index("Hand_L")
     axis = skel.offsets[hand] / np.linalg.norm(skel.offsets[hand])
