@@ -73,7 +73,7 @@ def solved_joints(skel: Skeleton, layout: Layout, root_joint: int) -> tuple[np.n
 
 
 def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray, root_pos: np.ndarray,
-                positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 5,
+                positions: np.ndarray, inliers: np.ndarray, root_joint: int, iters: int = 4,
                 prior_rot: float = 1.0, prior_pos: float = 0.5, huber_cm: float = 2.0,
                 smooth_frames: int = 9, step: int = 1, ref_frames: int = 7, jump_deg: float = 10.0,
                 block: int = 1024, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -243,11 +243,13 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
         if len(seg) == 0:
             continue
 
-        def residual(rot, pos):
-            g_rot, g_pos = fk(rot, local_positions(skel.offsets, pos, root_joint), skel.parents)
-            err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[:, seg], axis=-1)
-            w = vis[:, seg]
-            return np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)  # [F] cm
+        def residual(rot, pos, rows=slice(None)):  # [F] cm, inf where the segment shows no marker
+            g_rot, g_pos = fk(rot[rows], local_positions(skel.offsets, pos[rows], root_joint), skel.parents)
+            err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[rows][:, seg], axis=-1)
+            w = vis[rows][:, seg]
+            out = np.full(len(rot), np.inf)
+            out[rows] = np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)
+            return out
 
         res = [residual(best_rot, best_pos)]
         seen = res[0][np.isfinite(res[0])]
@@ -262,7 +264,7 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
             start[:, j] = best_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
             tries.append(refine_pose(skel, layout, config, start, best_pos, positions, inliers, root_joint,
                                      frames=redo, **refine_kw))
-            res.append(np.where(redo, residual(*tries[-1]), np.inf))
+            res.append(residual(*tries[-1], rows=redo))
         choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
         choice = median_filter(choice, size=hold_frames, mode="nearest")
         for c in np.unique(choice):

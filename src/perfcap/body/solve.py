@@ -333,7 +333,7 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
 
 
 def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
-              calibrate: bool, bf16: bool = True, sample: int = 4000) -> TakePlan:
+              calibrate: bool, bf16: bool = True, sample: int = 2000) -> TakePlan:
     """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
     frames spread over the take, so a long take needs one pass of this and one streaming pass."""
     f = positions.shape[0]
