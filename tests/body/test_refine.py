@@ -130,3 +130,30 @@ def test_twist_restarts_recover_a_half_turned_forearm(take):
     ok = refine_pose(*right)
     again = twist_restarts(skel, layout, layout.offsets, *ok, markers, seen, root)
     assert np.array_equal(again[0], ok[0])
+
+
+def test_limb_lengths_are_measured_from_the_markers(take):
+    """An actor whose forearms are 3 cm longer and shins 2 cm shorter than the skeleton fitted to them."""
+    from perfcap.anim.skeleton import Skeleton
+    from perfcap.body.refine import calibrate_bones
+
+    skel, layout, rot, pos, _ = take
+    root = skel.names.index("Hips")
+    actor = skel.offsets.copy()
+    for name, d_cm in (("Hand_L", 3.0), ("Hand_R", 3.0), ("Foot_L", -2.0), ("Foot_R", -2.0)):
+        j = skel.names.index(name)
+        actor[j] *= 1 + d_cm / np.linalg.norm(actor[j])
+    long = Skeleton(list(skel.names), skel.parents.copy(), actor, dict(skel.end_sites))
+    lp = pos.copy()
+    lp[:, 1:] = actor[1:]
+    lp[:, root] = pos[:, root]
+    markers = lbs_layout(*fk(rot, lp, skel.parents), layout)
+    seen = np.ones(markers.shape[:2], bool)
+    fit = refine_pose(skel, layout, layout.offsets, rot, pos[:, root], markers, seen, root, smooth_frames=1)
+    measured = calibrate_bones(skel, layout, layout.offsets, *fit, markers, seen, root)
+    error = np.abs(np.linalg.norm(measured.offsets, axis=-1) - np.linalg.norm(long.offsets, axis=-1))
+    before = np.abs(np.linalg.norm(skel.offsets, axis=-1) - np.linalg.norm(long.offsets, axis=-1))
+    changed = before > 1.0
+    # One round measures most of it (the fit still bends joints a little to make up for the rest).
+    assert changed.sum() == 4 and error[changed].sum() < 0.6 * before[changed].sum()
+    assert error[~changed].max() < 1.0  # cm

@@ -209,6 +209,56 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
         return rot, root_pos + t_f
 
 
+# Bones whose length the markers measure well: a limb segment with markers near both of its joints.
+# The spine's and neck's lengths trade off against the torso markers' offsets, so those stay as solved.
+LIMB_BONES = ("LowerArm_L", "Hand_L", "LowerArm_R", "Hand_R", "LowerLeg_L", "Foot_L", "LowerLeg_R", "Foot_R")
+
+
+def calibrate_bones(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
+                    root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
+                    bones: tuple[str, ...] = LIMB_BONES, max_res_cm: float = 5.0, ridge: float = 10.0,
+                    max_change: float = 0.2) -> Skeleton:
+    """This actor's limb lengths, measured from the markers given a fitted pose.
+
+    With the global rotations fixed, every marker is linear in the bone lengths (``p_j = p_root +
+    sum_a L_a G_parent(a) u_a`` over the bones ``a`` above joint ``j``, ``u_a`` the bone's direction),
+    so the lengths of ``bones`` (named by their child joint) that best explain the inlier markers over
+    all frames are one small least-squares problem; a free translation per frame is taken out by centring
+    each frame. The network's median bone lengths (:func:`perfcap.body.solve.actor_skeleton`) lean to
+    the database's: centimetres short on an actor with long forearms, and a fit with a short forearm
+    turns the hand to reach its markers. Markers off by more than ``max_res_cm`` are left out; ``ridge``
+    (cm^2 of squared residual per cm^2 of change) keeps what the markers barely see; no bone changes by
+    more than ``max_change`` of its length. ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]`` cm,
+    ``positions [F, M, 3]`` cm, ``inliers [F, M]`` (bool or weights). Returns the skeleton with them.
+    """
+    from perfcap.body.synth import lbs_layout
+
+    pick = np.array([skel.names.index(b) for b in bones if b in skel.names], dtype=np.int64)
+    length0 = np.linalg.norm(skel.offsets[pick], axis=-1)
+    pick, length0 = pick[length0 > 1e-6], length0[length0 > 1e-6]
+    if len(pick) == 0:
+        return skel
+    g_rot, g_pos = fk(local_rot, local_positions(skel.offsets, root_pos, root_joint), skel.parents)
+    r = positions - lbs_layout(g_rot, g_pos, layout, config)  # [F, M, 3]
+    use = np.asarray(inliers, np.float64) * (np.linalg.norm(r, axis=-1) < max_res_cm)
+    below = np.zeros((skel.num_joints, len(pick)))  # [J, B]: joint j moves with bone b's length
+    for i, b in enumerate(pick):
+        below[skel.descendants(b), i] = 1.0
+    u = skel.offsets[pick] / length0[:, None]  # [B, 3]
+    dirs = np.einsum("fbxy,by->fbx", g_rot[:, skel.parents[pick]], u)  # [F, B, 3]
+    w_below = (layout.weights[..., None] * below[layout.joints]).sum(1)  # [M, B]
+    a = w_below[None, :, :, None] * dirs[:, None]  # [F, M, B, 3]: d marker / d length
+    n = np.maximum(use.sum(1), 1e-9)[:, None, None]
+    a_c = a - (use[..., None, None] * a).sum(1, keepdims=True) / n[..., None]
+    r_c = r - (use[..., None] * r).sum(1, keepdims=True) / n
+    ata = np.einsum("fmbx,fm,fmcx->bc", a_c, use, a_c) + ridge * np.eye(len(pick))
+    atb = np.einsum("fmbx,fm,fmx->b", a_c, use, r_c)
+    delta = np.clip(np.linalg.solve(ata, atb), -max_change * length0, max_change * length0)
+    offsets = skel.offsets.copy()
+    offsets[pick] = u * (length0 + delta)[:, None]
+    return Skeleton(list(skel.names), skel.parents.copy(), offsets, dict(skel.end_sites))
+
+
 # Joints whose roll about their own bone the markers pin down only through the segment below (the
 # forearm: its one marker sits near the bone line, the wrist bar is on the hand). The network can get
 # that roll wrong by a half turn on poses far from the database, and the refinement, a local fit, then

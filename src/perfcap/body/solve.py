@@ -25,7 +25,7 @@ from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
-from perfcap.body.refine import refine_pose, twist_restarts
+from perfcap.body.refine import calibrate_bones, refine_pose, twist_restarts
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 
@@ -333,9 +333,12 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
 
 
 def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
-              calibrate: bool, bf16: bool = True, sample: int = 2000) -> TakePlan:
+              calibrate: bool, bf16: bool = True, sample: int = 2000, measure_bones: bool = True) -> TakePlan:
     """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
-    frames spread over the take, so a long take needs one pass of this and one streaming pass."""
+    frames spread over the take, so a long take needs one pass of this and one streaming pass.
+    Bone lengths: the network's medians (:func:`actor_skeleton`), then with ``measure_bones`` the limbs
+    measured from the markers after one marker fit (:func:`perfcap.body.refine.calibrate_bones`; one
+    round: a second, from the same network start, measured no better)."""
     f = positions.shape[0]
     idx = np.unique(np.linspace(0, f - 1, min(f, sample)).astype(np.int64))
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
@@ -350,7 +353,14 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     if calibrate:
         cfg = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy())
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
-    return TakePlan(reference, cfg, actor_skeleton(solver.skeleton, g_pos, solver.root_joint), lo, hi)
+    skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
+    if measure_bones:
+        # Spread-out sample frames are no sequence: no smoothing of the corrections across them.
+        local, root_pos, _, _ = ik(skel, g_rot, g_pos, solver.root_joint)
+        fit = refine_pose(skel, solver.layout, cfg, local, root_pos, positions[idx], inl.numpy(),
+                          solver.root_joint, smooth_frames=1, ref_frames=1)
+        skel = calibrate_bones(skel, solver.layout, cfg, *fit, positions[idx], inl.numpy(), solver.root_joint)
+    return TakePlan(reference, cfg, skel, lo, hi)
 
 
 @dataclass
@@ -431,7 +441,8 @@ def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarr
     (the paper's pipeline alone: several times faster, less exact on this actor's markers).
     """
     positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, config, config is None if calibrate is None else calibrate, bf16)
+    plan = plan_take(solver, positions, missing, config, config is None if calibrate is None else calibrate, bf16,
+                     measure_bones=refine)
     chunks = list(solve_chunks(solver, positions, missing, rate_hz, plan, smooth_s, bf16, progress=progress,
                                refine=refine))
     cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
@@ -493,7 +504,7 @@ def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.n
     from perfcap.anim.io import atomic_path
 
     positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, None, calibrate, bf16)
+    plan = plan_take(solver, positions, missing, None, calibrate, bf16, measure_bones=refine)
     f = positions.shape[0]
     skel = Skeleton(list(plan.skeleton.names), plan.skeleton.parents.copy(), plan.skeleton.offsets.copy(),
                     dict(plan.skeleton.end_sites))
