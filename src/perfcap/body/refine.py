@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.ndimage import maximum_filter1d, median_filter
+from scipy.ndimage import maximum_filter1d, median_filter, uniform_filter1d
 
 from perfcap.anim import rotations as R
 from perfcap.anim.filters import interp_frames, savgol
@@ -157,12 +157,11 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
                 b = (g_rot[:, solved_t] @ jr).transpose(-1, -2)  # [f, S, 3 (column), 3]
                 ybar = (torch.einsum("pk,fpkx->fpx", wa_pair, y[:, pair_m])
                         - w_sum[pair_m, pair_s][None, :, None] * g_pos[:, solved_t[pair_s]])  # [f, P, 3]
-                j_rot = torch.zeros(f, m, s, 3, 3, dtype=dt)  # [f, M, S, 3 (column), 3]
-                j_rot[:, pair_m, pair_s] = _cross(b[:, pair_s], ybar[:, :, None, :])
-                j_rot = j_rot.permute(0, 1, 4, 2, 3).reshape(f, 3 * m, 3 * s)
+                jac = torch.zeros(f, 3 * m, 3 + 3 * s, dtype=dt)
                 g_par = g_rot[:, parent] if parent >= 0 else torch.eye(3, dtype=dt).expand(f, 3, 3)
-                j_t = g_par[:, None].expand(-1, m, -1, -1).reshape(f, 3 * m, 3)
-                jac = torch.cat([j_t, j_rot], dim=-1)
+                jac[:, :, :3] = g_par[:, None].expand(-1, m, -1, -1).reshape(f, 3 * m, 3)
+                j_rot = jac[:, :, 3:].unflatten(1, (m, 3)).unflatten(-1, (s, 3))  # a view [f, M, 3, S, 3 (column)]
+                j_rot[:, pair_m, :, pair_s] = _cross(b[:, pair_s], ybar[:, :, None, :]).permute(1, 0, 3, 2)
                 wj = jac * irls.repeat_interleave(3, dim=1)[..., None]
                 params = torch.cat([t, theta.reshape(f, -1)], dim=-1)
                 h = jac.transpose(1, 2) @ wj + torch.diag_embed(2.0 * prior).expand(f, -1, -1)
@@ -268,7 +267,7 @@ TWIST_JOINTS = ("LowerArm_L", "LowerArm_R")
 
 def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: np.ndarray,
                    root_pos: np.ndarray, positions: np.ndarray, inliers: np.ndarray, root_joint: int,
-                   trigger_cm: float = 6.0, min_fraction: float = 0.1,
+                   trigger_cm: float = 8.0, min_fraction: float = 0.1,
                    angles_deg: tuple[float, ...] = (90.0, 180.0, 270.0), hold_frames: int = 31,
                    **refine_kw) -> tuple[np.ndarray, np.ndarray]:
     """Retry the refinement from other rolls of each :data:`TWIST_JOINTS` joint where its segment's
@@ -305,8 +304,12 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
         seen = res[0][np.isfinite(res[0])]
         if len(seen) == 0 or np.mean(seen > trigger_cm) < min_fraction:
             continue
-        # Only the stretches that are off (and the median filter's reach around them) are fitted again.
-        redo = maximum_filter1d(res[0] > trigger_cm, size=2 * hold_frames + 1)
+        # The choice is median-filtered over hold_frames, so a restart can only win where most of a
+        # window is off: only those stretches (and the filter's reach around them) are fitted again.
+        off = uniform_filter1d((res[0] > trigger_cm).astype(np.float64), size=hold_frames, mode="nearest") >= 0.5
+        if not off.any():
+            continue
+        redo = maximum_filter1d(off, size=2 * hold_frames + 1)
         axis = skel.offsets[skel.children(j)[0]] / np.linalg.norm(skel.offsets[skel.children(j)[0]])
         tries = [(best_rot, best_pos)]
         for a in angles_deg:

@@ -333,12 +333,14 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
 
 
 def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
-              calibrate: bool, bf16: bool = True, sample: int = 2000, measure_bones: bool = True) -> TakePlan:
+              calibrate: bool, bf16: bool = True, sample: int = 2000, measure_bones: bool = True,
+              bone_sample: int = 500) -> TakePlan:
     """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
     frames spread over the take, so a long take needs one pass of this and one streaming pass.
     Bone lengths: the network's medians (:func:`actor_skeleton`), then with ``measure_bones`` the limbs
-    measured from the markers after one marker fit (:func:`perfcap.body.refine.calibrate_bones`; one
-    round: a second, from the same network start, measured no better)."""
+    measured from the markers after one marker fit on up to ``bone_sample`` of those frames
+    (:func:`perfcap.body.refine.calibrate_bones`; one round: a second, from the same network start,
+    measured no better)."""
     f = positions.shape[0]
     idx = np.unique(np.linspace(0, f - 1, min(f, sample)).astype(np.int64))
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
@@ -355,11 +357,14 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
     skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
     if measure_bones:
-        # Spread-out sample frames are no sequence: no smoothing of the corrections across them.
-        local, root_pos, _, _ = ik(skel, g_rot, g_pos, solver.root_joint)
-        fit = refine_pose(skel, solver.layout, cfg, local, root_pos, positions[idx], inl.numpy(),
-                          solver.root_joint, smooth_frames=1, ref_frames=1)
-        skel = calibrate_bones(skel, solver.layout, cfg, *fit, positions[idx], inl.numpy(), solver.root_joint)
+        # Spread-out sample frames are no sequence: no smoothing of the corrections across them; and
+        # eight lengths need far fewer frames than the plan's sample.
+        b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), bone_sample)).astype(np.int64))
+        local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
+        x_b, inl_b = positions[idx[b]], inl.numpy()[b]
+        fit = refine_pose(skel, solver.layout, cfg, local, root_pos, x_b, inl_b, solver.root_joint,
+                          smooth_frames=1, ref_frames=1)
+        skel = calibrate_bones(skel, solver.layout, cfg, *fit, x_b, inl_b, solver.root_joint)
     return TakePlan(reference, cfg, skel, lo, hi)
 
 
