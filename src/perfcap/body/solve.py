@@ -1,11 +1,13 @@
 """The solve pipeline: a raw marker take to a clean skeleton animation, no cleaning pass before it.
 
-``take -> labels mapped to the layout -> outlier removal (pairwise distance ranges seen in training)
--> local frame (robust torso fit) -> network per frame -> world -> Savitzky-Golay -> SVD
-orthogonalization -> fixed bone lengths + IK -> BVH``.
+``take -> labels mapped to the layout -> temporal outliers -> outlier removal (pairwise distance
+ranges seen in training) -> short gaps filled -> local frame (robust torso fit) -> network per frame
+-> world -> Savitzky-Golay -> SVD orthogonalization -> fixed bone lengths + IK -> marker fit
+(:mod:`perfcap.body.refine`) -> BVH``.
 
-Optionally (``calibrate``, on by default) a second pass: the marker offsets of this actor are
-measured from the first pass's solved joints and fed to the network as the marker configuration.
+A take plan comes first, from a sample of frames: the actor's size, (with ``calibrate``, on by
+default) the marker offsets of this actor measured from a first pass's solved joints and fed to the
+network as the marker configuration, and the bone lengths (limbs measured from the markers).
 """
 
 from __future__ import annotations
