@@ -83,13 +83,15 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
     ``inliers`` may be weights in [0, 1] (a filled gap counts less than a seen marker). No marker is
     gated on its distance from the network's pose: shifted markers are gone by then (temporal and
     pairwise outlier removal), the Huber loss bounds what a remaining one can pull, and where the
-    network is wrong by a half turn the markers far from it are exactly the ones to follow. The corrections are smoothed
-    over ``smooth_frames`` (Savitzky-Golay) so the fit adds no jitter; because they are that smooth,
-    they are fitted on every ``step``-th frame only (and the last) and interpolated in between: a
-    120 Hz take fitted at 30 Hz costs a quarter. ``iters`` Levenberg-Marquardt iterations, on blocks of
-    ``block`` frames (memory). A fit frame whose correction of any joint differs by more than ``jump_deg``
-    from the median of the ``ref_frames`` fit frames around it is fitted again, its prior centred on
-    that median. ``frames [F]`` bool: fit only there (elsewhere the result is not meaningful).
+    network is wrong by a half turn the markers far from it are exactly the ones to follow.
+
+    The corrections are smoothed over ``smooth_frames`` (Savitzky-Golay) so the fit adds no jitter;
+    because they are that smooth, they are fitted on every ``step``-th frame only (and the last) and
+    interpolated in between: a 120 Hz take fitted at 30 Hz costs a quarter. ``iters``
+    Levenberg-Marquardt iterations, on blocks of ``block`` frames (memory). A fit frame whose correction
+    of any joint differs by more than ``jump_deg`` from the median of the ``ref_frames`` fit frames
+    around it is fitted again, its prior centred on that median. ``frames [F]`` bool: fit only there
+    (elsewhere the result is not meaningful).
 
     ``local_rot [F, J, 3, 3]``, ``root_pos [F, 3]`` cm, ``positions [F, M, 3]`` cm, ``inliers [F, M]``.
     Returns the corrected (local_rot, root_pos).
@@ -167,9 +169,11 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
                 h = jac.transpose(1, 2) @ wj + torch.diag_embed(2.0 * prior).expand(f, -1, -1)
                 g = (wj.transpose(1, 2) @ r.reshape(f, -1, 1))[..., 0] + 2.0 * prior * (params - centre)
                 diag = torch.diagonal(h, dim1=1, dim2=2)
-                # Positive definite, and the prior bounds its conditioning: float32 Cholesky suffices.
-                chol = torch.linalg.cholesky(h + torch.diag_embed(lam * diag))
+                # Positive definite, and the prior bounds its conditioning: float32 Cholesky suffices
+                # (a frame where it still fails takes no step and is damped harder).
+                chol, info = torch.linalg.cholesky_ex(h + torch.diag_embed(lam * diag))
                 step_ = torch.cholesky_solve(-g[..., None], chol)[..., 0]
+                step_ = torch.where((info == 0)[:, None] & torch.isfinite(step_), step_, torch.zeros_like(step_))
                 t_new, theta_new = t + step_[:, :3], theta + step_[:, 3:].reshape(f, s, 3)
                 cand = pose(theta_new, t_new, rot0, pos0)
                 c_new = cost(cand[3], theta_new, t_new, tgt, msk, theta_c, t_c)

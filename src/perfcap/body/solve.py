@@ -413,9 +413,10 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
         if refine:
             step = max(1, int(round(rate_hz / refine_hz)))
+            weight = np.where(inl.numpy(), 1.0, fill_weight * filled)[keep]  # [n, M]
             for fit in (refine_pose, twist_restarts):
                 local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, x_filled[keep],
-                                      np.where(inl.numpy(), 1.0, fill_weight * filled)[keep], solver.root_joint, step=step)
+                                      weight, solver.root_joint, step=step)
             gr, gp = fk(local, local_positions(plan.skeleton.offsets, root_pos, solver.root_joint),
                         plan.skeleton.parents)
         bar.update(e - s)
