@@ -38,6 +38,12 @@ def test_temporal_outliers_catch_shifted_samples_and_keep_clean_ones(take):
     assert flagged[visible & ~shifted].mean() < 0.01
     assert not flagged[~visible].any()
     assert temporal_outliers(markers, np.ones(markers.shape[:2], bool)).mean() < 0.005  # real motion
+    # a marker with one neighbour in reach (the last frame, after a gap) is judged by how far it moved
+    lone = np.ones(markers.shape[:2], bool)
+    lone[-3:-1, 2] = False  # the last frame's one visible neighbour is 3 frames back
+    moved = markers.copy()
+    moved[-1, 2] += np.array([60.0, 0.0, 0.0])
+    assert temporal_outliers(moved, lone)[-1, 2] and not temporal_outliers(markers, lone)[-1, 2]
     # a subset of frames gives the same answer as the whole take
     idx = np.array([0, 7, 30, 59])
     assert np.array_equal(temporal_outliers(noisy, visible, idx), flagged[idx])

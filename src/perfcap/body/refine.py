@@ -288,6 +288,19 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
 
     best_rot, best_pos = local_rot.copy(), root_pos.copy()
     vis = np.asarray(inliers, bool)
+    every = np.ones(len(best_rot), bool)
+
+    def marker_error(rot, pos, rows):  # [n, M] cm over the frames ``rows``
+        g_rot, g_pos = fk(rot[rows], local_positions(skel.offsets, pos[rows], root_joint), skel.parents)
+        return np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config) - positions[rows], axis=-1)
+
+    def residual(err, seg, rows):  # [F] cm: the segment's mean over seen markers; inf where none or not fitted
+        w = vis[rows][:, seg]
+        out = np.full(len(best_rot), np.inf)
+        out[rows] = np.where(w.any(1), (err[:, seg] * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)
+        return out
+
+    err_now = marker_error(best_rot, best_pos, every)
     for name in TWIST_JOINTS:
         if name not in skel.names or len(skel.children(skel.names.index(name))) != 1:
             continue
@@ -295,16 +308,7 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
         seg = np.nonzero(np.isin(layout.primary_joint(), skel.descendants(j)[1:]))[0]
         if len(seg) == 0:
             continue
-
-        def residual(rot, pos, rows=slice(None)):  # [F] cm, inf where the segment shows no marker
-            g_rot, g_pos = fk(rot[rows], local_positions(skel.offsets, pos[rows], root_joint), skel.parents)
-            err = np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config)[:, seg] - positions[rows][:, seg], axis=-1)
-            w = vis[rows][:, seg]
-            out = np.full(len(rot), np.inf)
-            out[rows] = np.where(w.any(1), (err * w).sum(1) / np.maximum(w.sum(1), 1), np.inf)
-            return out
-
-        res = [residual(best_rot, best_pos)]
+        res = [residual(err_now, seg, every)]
         seen = res[0][np.isfinite(res[0])]
         if len(seen) == 0 or np.mean(seen > trigger_cm) < min_fraction:
             continue
@@ -321,10 +325,11 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
             start[:, j] = best_rot[:, j] @ R.quat_to_mat(R.quat_from_axis_angle(axis, np.radians(a)))
             tries.append(refine_pose(skel, layout, config, start, best_pos, positions, inliers, root_joint,
                                      frames=redo, **refine_kw))
-            res.append(residual(*tries[-1], rows=redo))
+            res.append(residual(marker_error(*tries[-1], redo), seg, redo))
         choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
         choice = median_filter(choice, size=hold_frames, mode="nearest")
         for c in np.unique(choice):
             sel = choice == c
             best_rot[sel], best_pos[sel] = tries[c][0][sel], tries[c][1][sel]
+        err_now = marker_error(best_rot, best_pos, every)
     return best_rot, best_pos

@@ -101,22 +101,29 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     from its own track for a frame, which the pairwise distance test misses when the marker's few
     neighbours on the body (a hand's two) are occluded. The best of many pairs is robust to neighbours
     that are themselves shifted, and at 30 Hz a real hand's acceleration stays under 2 cm of
-    prediction error in 99 % of samples. A sample with no visible pair around it is kept.
+    prediction error in 99 % of samples. A sample with one visible neighbour only is an outlier when it
+    lies more than ``threshold_cm`` per frame of distance, plus one, from it; with none, it is kept.
     ``positions [F, M, 3]`` cm, ``visible [F, M]`` bool.
     """
     f = positions.shape[0]
     t = np.arange(f) if frames is None else np.asarray(frames)
-    best = np.full((len(t), positions.shape[1]), np.inf)
+    best = np.full((len(t), positions.shape[1]), np.inf)  # best pair's prediction error, cm
+    near = np.full_like(best, np.inf)  # nearest single neighbour, cm per frame of distance + 1
     offsets = [k for k in range(-radius, radius + 1) if k]
     for i, a in enumerate(offsets):
         ia = np.clip(t + a, 0, f - 1)
         ok_a = visible[ia] & ((t + a >= 0) & (t + a < f))[:, None]
+        d = np.linalg.norm(positions[t] - positions[ia], axis=-1) / (1 + abs(a))
+        near = np.where(ok_a, np.minimum(near, d), near)
         for b in offsets[i + 1:]:
             ib = np.clip(t + b, 0, f - 1)
             ok = ok_a & visible[ib] & ((t + b >= 0) & (t + b < f))[:, None]
             pred = positions[ia] + (positions[ib] - positions[ia]) * (-a / (b - a))
             best = np.where(ok, np.minimum(best, np.linalg.norm(positions[t] - pred, axis=-1)), best)
-    return visible[t] & np.isfinite(best) & (best > threshold_cm)
+    # With one neighbour only (the end of a take, a marker coming back from a gap) the test is how far
+    # it moved: more than threshold_cm per frame of distance, plus one, is no hand at 30 Hz.
+    off = np.where(np.isfinite(best), best > threshold_cm, np.isfinite(near) & (near > threshold_cm))
+    return visible[t] & off
 
 
 def fill_gaps(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
