@@ -177,3 +177,23 @@ def mat_from_axis_angle_torch(aa: torch.Tensor) -> torch.Tensor:
     s, c = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
     eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(k.shape)
     return eye + s * k + (1 - c) * (k @ k)
+
+
+def rotvec_exp_and_right_jacobian_torch(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation vectors ``[..., 3]`` (rad) to ``exp([theta]x)`` and the right Jacobian ``J_r(theta)``,
+    both ``[..., 3, 3]`` (``exp(theta + d) ~ exp(theta) exp(J_r d)``): what a solver that perturbs
+    rotations on the right needs (the marker fit, the baseline)."""
+    a2 = (theta * theta).sum(-1)[..., None, None]
+    a = torch.sqrt(a2)
+    small = a < 1e-4
+    a_safe = torch.where(small, torch.ones_like(a), a)
+    # Taylor series below 1e-4 rad: the closed forms lose all precision there in float32.
+    s1 = torch.where(small, 1.0 - a2 / 6.0, torch.sin(a_safe) / a_safe)
+    c1 = torch.where(small, 0.5 - a2 / 24.0, (1.0 - torch.cos(a_safe)) / a_safe ** 2)
+    s3 = torch.where(small, 1.0 / 6.0 - a2 / 120.0, (a_safe - torch.sin(a_safe)) / a_safe ** 3)
+    x, y, z = theta.unbind(-1)
+    o = torch.zeros_like(x)
+    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(theta.shape[:-1] + (3, 3))
+    k2 = k @ k
+    eye = torch.eye(3, dtype=theta.dtype)
+    return eye + s1 * k + c1 * k2, eye - c1 * k + s3 * k2

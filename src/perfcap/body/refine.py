@@ -11,7 +11,8 @@ rotation vectors ``theta_j`` (rad) on the right of the network's local rotations
 Levenberg-Marquardt with iteratively reweighted least squares for the Huber loss, using the analytic
 Jacobian: a right perturbation ``exp(eps)`` of joint ``j`` moves a point ``y`` of its subtree by
 ``(G_j eps) x (y - p_j)``, and ``eps = J_r(theta) dtheta`` with ``J_r`` the right Jacobian of SO(3)
-(the same derivation as the baseline's, :mod:`perfcap.body.baseline`, batched over frames in torch).
+(the same derivation as the baseline's, :mod:`perfcap.body.baseline`, batched over frames in torch;
+:func:`perfcap.anim.rotations.rotvec_exp_and_right_jacobian_torch` for both).
 Each frame is its own ``3 + 3S``-parameter problem (``S`` joints with markers below them), so the
 normal equations are a batch of small solves; a few iterations converge where first-order steps
 need hundreds.
@@ -29,25 +30,6 @@ from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body.layout import Layout
 
 
-def so3_exp_and_right_jacobian(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotation vectors ``[..., 3]`` (rad) to ``exp([theta]x)`` and the right Jacobian ``J_r(theta)``,
-    both ``[..., 3, 3]`` (``exp(theta + d) ~ exp(theta) exp(J_r d)``)."""
-    a2 = (theta * theta).sum(-1)[..., None, None]
-    a = torch.sqrt(a2)
-    small = a < 1e-4
-    a_safe = torch.where(small, torch.ones_like(a), a)
-    # Taylor series below 1e-4 rad: the closed forms lose all precision there in float32.
-    s1 = torch.where(small, 1.0 - a2 / 6.0, torch.sin(a_safe) / a_safe)
-    c1 = torch.where(small, 0.5 - a2 / 24.0, (1.0 - torch.cos(a_safe)) / a_safe ** 2)
-    s3 = torch.where(small, 1.0 / 6.0 - a2 / 120.0, (a_safe - torch.sin(a_safe)) / a_safe ** 3)
-    x, y, z = theta.unbind(-1)
-    o = torch.zeros_like(x)
-    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(theta.shape[:-1] + (3, 3))
-    k2 = k @ k
-    eye = torch.eye(3, dtype=theta.dtype)
-    return eye + s1 * k + c1 * k2, eye - c1 * k + s3 * k2
-
-
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Cross product over the last axis with broadcasting (``torch.linalg.cross`` is several times
     slower on these many small vectors)."""
@@ -62,11 +44,8 @@ def solved_joints(skel: Skeleton, layout: Layout, root_joint: int) -> tuple[np.n
     ``s`` is an ancestor-or-self of joint ``j``)."""
     n = skel.num_joints
     anc = np.zeros((n, n), dtype=bool)
-    for j in range(n):
-        a = j
-        while a >= 0:
-            anc[j, a] = True
-            a = skel.parents[a]
+    for a in range(n):
+        anc[skel.descendants(a), a] = True
     used = np.unique(layout.joints[layout.weights > 0])
     solved = np.array([a for a in range(n) if anc[used, a].any() and anc[a, root_joint]], dtype=np.int64)
     return solved, anc[:, solved]
@@ -124,7 +103,7 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
     prior = torch.cat([torch.full((3,), prior_pos), torch.full((3 * s,), prior_rot)]).to(dt)  # [P]
 
     def pose(theta: torch.Tensor, t: torch.Tensor, rot0: torch.Tensor, pos0: torch.Tensor):
-        e, jr = so3_exp_and_right_jacobian(theta)
+        e, jr = R.rotvec_exp_and_right_jacobian_torch(theta)
         rot = rot0.clone()
         rot[:, solved_t] = rot0[:, solved_t] @ e
         lp = offsets.expand(rot.shape[0], -1, -1).clone()
@@ -206,7 +185,7 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
         every = np.arange(n)
         theta_f = interp_frames(savgol(theta_all.numpy(), smooth_frames, 2), fit, every)
         t_f = interp_frames(savgol(t_all.numpy(), smooth_frames, 2), fit, every)
-        e, _ = so3_exp_and_right_jacobian(torch.as_tensor(theta_f, dtype=torch.float64))
+        e, _ = R.rotvec_exp_and_right_jacobian_torch(torch.as_tensor(theta_f, dtype=torch.float64))
         rot = np.asarray(local_rot, dtype=np.float64).copy()
         rot[:, solved] = rot[:, solved] @ e.numpy()
         return rot, root_pos + t_f

@@ -146,6 +146,15 @@ def fill_gaps(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple
     return np.where(fill[..., None], p0 + (p1 - p0) * a, positions), fill
 
 
+def find_inliers(positions: np.ndarray, missing: np.ndarray, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                 ) -> torch.Tensor:
+    """The samples of ``frames`` a solve may trust, ``[n, M]`` bool: visible, on their own track in time
+    (:func:`temporal_outliers`, judged with the whole take around them) and within the pairwise
+    distance ranges ``lo``, ``hi`` (:func:`remove_outliers`). ``positions [F, M, 3]``, ``missing [F, M]``."""
+    vis = torch.as_tensor(~missing[frames] & ~temporal_outliers(positions, ~missing, frames))
+    return remove_outliers(torch.as_tensor(positions[frames], dtype=torch.float32), vis, lo, hi)
+
+
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                          min_frames: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """Distance ranges ``[M, M]`` (cm) widened for this take: each pair's training range, united with the
@@ -353,11 +362,9 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     f = positions.shape[0]
     idx = np.unique(np.linspace(0, f - 1, min(f, sample)).astype(np.int64))
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
-    vis = torch.as_tensor(~missing[idx])
     torso = solver.layout.indices(list(TORSO_MARKERS))
-    vis &= torch.as_tensor(~temporal_outliers(positions, ~missing, idx))
     lo, hi = take_distance_ranges(positions[idx], missing[idx], solver.dist_lo, solver.dist_hi)
-    inl = remove_outliers(x, vis, lo, hi)
+    inl = find_inliers(positions, missing, idx, lo, hi)
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
     cfg = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
     g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
@@ -407,11 +414,9 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
     for s in range(0, f, chunk_frames):
         e = min(f, s + chunk_frames)
         lo, hi = max(0, s - pad), min(f, e + pad)
-        x = torch.as_tensor(positions[lo:hi], dtype=torch.float32)
-        vis = torch.as_tensor(~missing[lo:hi] & ~temporal_outliers(positions, ~missing, np.arange(lo, hi)))
-        inl = remove_outliers(x, vis, plan.dist_lo, plan.dist_hi)
+        inl = find_inliers(positions, missing, np.arange(lo, hi), plan.dist_lo, plan.dist_hi)
         max_gap = int(round(max_gap_s * rate_hz))
-        x_filled, filled = fill_gaps(x.numpy(), inl.numpy(), max_gap)
+        x_filled, filled = fill_gaps(positions[lo:hi], inl.numpy(), max_gap)
         g_rot, g_pos = _raw_solve(solver, torch.as_tensor(x_filled, dtype=torch.float32),
                                   inl | torch.as_tensor(filled), plan.reference, plan.config, bf16, max_gap=max_gap)
         g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
