@@ -17,13 +17,34 @@ def test_shipped_model_small_and_loads():
 
 
 def test_chunked_prediction_equals_whole():
-    torch.manual_seed(0)
-    m = UNet1D(UNetConfig(widths=(16, 24, 32, 40)))
-    m.eval()
-    f = np.random.default_rng(0).standard_normal((3000, 39)).astype(np.float32)
-    whole = infer.predict(f, m, chunk_frames=10 ** 6)
-    chunked = infer.predict(f, m, chunk_frames=640, margin=256)
-    assert np.abs(whole - chunked).max() < 1e-4
+    # both normalisations: the local cmvn window must sit inside the chunk margin
+    for norm in ("global", "cmvn"):
+        torch.manual_seed(0)
+        m = UNet1D(UNetConfig(widths=(16, 24, 32, 40), norm=norm))
+        m.eval()
+        f = np.random.default_rng(0).standard_normal((3000, 39)).astype(np.float32)
+        f[:, 0] += np.repeat(np.random.default_rng(1).uniform(-8, 0, 30), 100)  # loud and quiet stretches
+        whole = infer.predict(f, m, chunk_frames=10 ** 6)
+        chunked = infer.predict(f, m, chunk_frames=640, margin=256)
+        assert np.abs(whole - chunked).max() < 1e-4, norm
+
+
+def test_cmvn_removes_a_microphone_colouring():
+    # a fixed filter on the audio is a constant added to the cepstra: the normalised features barely move
+    from scipy.signal import lfilter
+
+    from perfcap.speech.features import mfcc
+    from perfcap.speech.model import local_cmvn
+    from perfcap.speech.train import peaking_eq
+
+    a, sr, _ = phonemes.espeak_synth("Bring the paper bag back to my mother.", "en-us", rate=160)
+    a = audio.resample(a, sr)
+    b = lfilter([1.0, -0.7], [1.0], peaking_eq(a.astype(np.float64), 1500.0, 9.0, 1.0)).astype(np.float32) * 0.3
+    fa, fb = (torch.from_numpy(mfcc(x))[None] for x in (a, b))
+    loud = fa[0, :, 0] > fa[0, :, 0].max() - 5
+    raw = (fa - fb)[0, loud, 1:13].abs().mean()
+    norm = (local_cmvn(fa, 201) - local_cmvn(fb, 201))[0, loud, :13].abs().mean()
+    assert norm < 0.35 * raw, (float(norm), float(raw))
 
 
 def _heldout(text, voice):

@@ -11,7 +11,7 @@ from perfcap.speech.train import TrainConfig, crop, train
 
 def test_generate_train_resume(tmp_path):
     st = data.generate(tmp_path / "d", n_train=6, n_val_per_voice=1, shard_size=3, progress=False)
-    assert st == {"train": 6, "val": len(data.voices("val"))}
+    assert st == {"train": 6, "val": len(data.voices("val")), "test": len(data.voices("test"))}
     tr, va = data.load_split(tmp_path / "d", "train"), data.load_split(tmp_path / "d", "val")
     held = {u["meta"]["voice"] for u in va}
     assert not held & {u["meta"]["voice"] for u in tr}
@@ -24,7 +24,7 @@ def test_generate_train_resume(tmp_path):
     assert best.exists()
     cfg.steps = 5
     train(cfg, resume=True, progress=False)
-    ck = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=False)
+    ck = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=True)
     assert ck["step"] == 5
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     assert [h["step"] for h in hist] == [3, 5]

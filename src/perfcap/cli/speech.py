@@ -34,7 +34,8 @@ def cmd_train(a) -> int:
 
     cfg = TrainConfig(data=a.data, out=a.out, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
                       threads=a.threads, bf16=a.bf16, aug=not a.no_aug, eval_every=a.eval_every,
-                      ckpt_every=a.ckpt_every)
+                      ckpt_every=a.ckpt_every, norm=a.norm, loss=a.loss, real_share=a.real_share,
+                      p_mic=a.p_mic, p_band=a.p_band, snr_db=(a.snr_min, a.snr_max))
     best = train(cfg, resume=a.resume)
     print(f"best model: {best}")
     if a.export:
@@ -123,14 +124,14 @@ def cmd_evaluate(a) -> int:
     from perfcap.anim.io import write_text_atomic
     from perfcap.speech import evaluate
 
-    rep = evaluate.run(a.data, a.model, max_per_voice=a.max_per_voice, real=not a.no_real, bf16=a.bf16)
-    text = json.dumps(rep, indent=1)
+    rep = evaluate.run(a.data, a.model, split=a.split, max_per_voice=a.max_per_voice,
+                       max_align_per_voice=a.max_align_per_voice, real=not a.no_real, bf16=a.bf16)
     if a.output:
-        write_text_atomic(a.output, text)
+        write_text_atomic(a.output, json.dumps(rep, indent=1, ensure_ascii=False) + "\n")
     print(evaluate.summary(rep))
     if a.check:
         ok = evaluate.passes(rep)
-        print("targets met" if ok else "targets NOT met")
+        print(f"targets met on {a.split}" if ok else f"targets NOT met on {a.split}")
         return 0 if ok else 1
     return 0
 
@@ -141,6 +142,17 @@ def cmd_preview(a) -> int:
     x, curves, _ = _curves_for(a)
     preview.render(a.audio, x, curves, a.output, size=a.size)
     print(f"wrote {a.output}")
+    return 0
+
+
+def cmd_finetune(a) -> int:
+    """Fine-tune the speech model on recorded lines with transcripts (see :mod:`perfcap.speech.finetune`)."""
+    from perfcap.speech import finetune
+
+    s = finetune.finetune(a.lines, a.out, base_model=a.model, steps=a.steps, lr=a.lr, language=a.lang,
+                          resume=a.resume, threads=a.threads, batch=a.batch, seed=a.seed)
+    print(f"fine-tuned on {len(s['accepted'])} lines ({s['hours']['accepted']:.3f} h), "
+          f"{len(s['refused'])} refused; wrote {s['model']} and {Path(a.out) / 'lines.json'}")
     return 0
 
 
@@ -186,6 +198,16 @@ def register(subparsers) -> None:
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--no-aug", action="store_true")
+    p.add_argument("--norm", choices=("cmvn", "global"), default="cmvn",
+                   help="feature normalisation in the model: local per-utterance cmvn, or the training set's only (default: %(default)s)")
+    p.add_argument("--loss", choices=("balanced", "l1"), default="balanced",
+                   help="balanced: per-control scale, L1+L2, lip aperture; l1: the first model's (default: %(default)s)")
+    p.add_argument("--real-share", type=float, default=0.3,
+                   help="share of crops from real and neural-TTS utterances (default: %(default)s)")
+    p.add_argument("--p-mic", type=float, default=0.5, help="probability of microphone colouring (default: %(default)s)")
+    p.add_argument("--p-band", type=float, default=0.3, help="probability of a band limit or codec (default: %(default)s)")
+    p.add_argument("--snr-min", type=float, default=0.0, help="background noise SNR range, dB (default: %(default)s)")
+    p.add_argument("--snr-max", type=float, default=30.0, help="(default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
     p.add_argument("--export", default=None, help="copy the best model here at the end")
     p.set_defaults(func=cmd_train)
@@ -220,13 +242,17 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_align)
 
-    p = sub.add_parser("evaluate", help="metrics on held-out voices and the real recordings")
+    p = sub.add_parser("evaluate", help="the animate path vs the rules on held-out voices: r, closures, cues")
     p.add_argument("--data", default=DEFAULT_DATA)
-    p.add_argument("--model", default=None)
-    p.add_argument("--max-per-voice", type=int, default=40)
+    p.add_argument("--split", default="test", choices=["val", "test"],
+                   help="val chooses settings; test is only reported (default test)")
+    p.add_argument("--model", default=None, help="speech model (default models/speech/speech_unet.pt)")
+    p.add_argument("--max-per-voice", type=int, default=40, help="utterances per voice (default 40)")
+    p.add_argument("--max-align-per-voice", type=int, default=30,
+                   help="English synthetic utterances per voice for the rules path via alignment (0: skip)")
     p.add_argument("--no-real", action="store_true", help="skip the recordings in ../shared/data/speech")
-    p.add_argument("--bf16", action="store_true")
-    p.add_argument("--check", action="store_true", help="exit 1 when the issue's targets are not met")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast for the model path")
+    p.add_argument("--check", action="store_true", help="exit 1 unless the issue's targets hold on the split")
     p.add_argument("-o", "--output", default=None, help="write the full report (JSON)")
     p.set_defaults(func=cmd_evaluate)
 
@@ -235,3 +261,17 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--size", type=int, default=360, help="face panel height in pixels")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("finetune", help="fine-tune the model on your recorded lines (audio + same-named .txt)")
+    p.add_argument("--lines", required=True, help="folder of audio files (.wav .flac .ogg .aiff .mp3) with "
+                   "same-named .txt transcripts (searched recursively)")
+    p.add_argument("--out", required=True, help="run folder: model.pt, lines.json, checkpoints")
+    p.add_argument("--model", default=None, help="base model (default models/speech/speech_unet.pt)")
+    p.add_argument("--steps", type=int, default=600, help="training steps (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default: %(default)s)")
+    p.add_argument("--batch", type=int, default=16, help="4 s crops per step (default: %(default)s)")
+    p.add_argument("--lang", default="en", help="transcript language, an espeak-ng voice (en, es, pt-br...)")
+    p.add_argument("--seed", type=int, default=0, help="validation split and training draws (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
+    p.set_defaults(func=cmd_finetune)

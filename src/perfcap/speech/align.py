@@ -22,17 +22,19 @@ from perfcap.speech import audio as audio_mod
 from perfcap.speech import phonemes as ph
 from perfcap.speech.features import FPS, SR, mfcc_frames
 
-_IPA_TO_ARPA = {v: k for k, v in ph.ARPABET_TO_IPA.items() if k not in ("AX", "AXR", "IX", "UX", "EL", "EM", "EN",
-                                                                       "NX", "WH", "H", "Q", "DX")}
-_IPA_TO_ARPA.update({"ə": "AH", "ɚ": "ER", "ɐ": "AH", "ɾ": "T", "a": "AA", "o": "OW", "e": "EY", "ɒ": "AA",
+# pocketsphinx's filler phones (+UH+, +NSN+, ...) are left out: a dictionary word made of them cannot be added
+_IPA_TO_ARPA = {v: k for k, v in ph.ARPABET_TO_IPA.items() if k.isalpha() and k not in (
+    "AX", "AXR", "IX", "UX", "EL", "EM", "EN", "NX", "WH", "H", "Q", "DX")}
+_IPA_TO_ARPA.update({"ʌ": "AH", "ə": "AH", "ɚ": "ER", "ɐ": "AH", "ɾ": "T", "a": "AA", "o": "OW", "e": "EY", "ɒ": "AA",
                      "ɜ": "ER", "ɪə": "IH R", "eə": "EH R", "ʊə": "UH R", "ɡ": "G", "ᵻ": "IH", "ɑɹ": "AA R",
                      "ɔɹ": "AO R", "ɛɹ": "EH R", "ɪɹ": "IH R", "ʊɹ": "UH R", "aɪə": "AY ER", "iə": "IY AH",
                      "ʔ": "T", "ɬ": "L", "x": "K", "ɫ": "L", "r": "R"})
 
 
 def words_of(text: str) -> list[str]:
-    """Lower-case words of a transcript (punctuation removed, apostrophes kept)."""
-    return re.findall(r"[a-z0-9']+", text.lower().replace("’", "'"))
+    """Lower-case words of a transcript (punctuation removed, apostrophes kept inside words: a quote mark on
+    its own is not a word)."""
+    return re.findall(r"[a-z0-9]+(?:'[a-z0-9]+)*", text.lower().replace("’", "'"))
 
 
 def _espeak_arpabet(word: str, voice: str = "en-us") -> str:
@@ -73,7 +75,10 @@ def align_pocketsphinx(audio: np.ndarray, text: str) -> list[ph.Phone]:
             pron = _espeak_arpabet(w)
             if not pron:
                 raise PerfcapError(f"no pronunciation for the word {w!r}")
-            dec.add_word(w, pron, True)
+            try:
+                dec.add_word(w, pron, True)
+            except RuntimeError:
+                raise PerfcapError(f"no pronunciation for the word {w!r} (write numbers and symbols as words)") from None
     pcm = (np.clip(audio, -1, 1) * 32767).astype(np.int16).tobytes()
     try:
         dec.set_align_text(" ".join(words))

@@ -48,12 +48,19 @@ TRAIN_VARIANTS = ["", "f1", "f2", "f3", "f5", "m1", "m2", "m4", "m5", "m6", "m7"
                   "michel", "norbert", "paul", "pedro", "quincy", "rob", "robert", "steph", "travis",
                   "victor", "zac", "Diogo", "Henrique", "Hugo", "Mario", "miguel", "pablo", "marcelo"]
 MBROLA_TRAIN = {"en": ["us1", "us3", "en1"], "es": ["es1", "mx2", "vz1"], "pt": ["br1", "br4", "pt1"]}
-# held out: whole voices, one or more per language
+# held out: whole voices, one or more per language. Validation voices choose checkpoints, thresholds and
+# augmentation; test voices (variants in neither list above) are only ever reported.
 VAL_VOICES = {
     "en": ["espeak:en-us+f4", "espeak:en+m3", "mbrola:us2"],
     "es": ["espeak:es+f4", "mbrola:es2"],
     "pt": ["espeak:pt-br+m3", "mbrola:br3"],
 }
+TEST_VOICES = {
+    "en": ["espeak:en-us+m8", "espeak:en-gb-x-rp+Michael", "espeak:en+shelby"],
+    "es": ["espeak:es+antonio", "espeak:es-419+Gene"],
+    "pt": ["espeak:pt-br+sandro", "espeak:pt+steph2"],
+}
+HELD_OUT = {"val": VAL_VOICES, "test": TEST_VOICES}
 
 
 def sentences(language: str, limit: int = 20000, seed: int = 0) -> list[str]:
@@ -87,11 +94,11 @@ def sentences(language: str, limit: int = 20000, seed: int = 0) -> list[str]:
 
 
 def voices(split: str) -> list[tuple[str, str, str]]:
-    """``(language, engine, name)`` voices of a split (``"train"`` or ``"val"``); installed MBROLA only."""
-    held = {v for vs in VAL_VOICES.values() for v in vs}
+    """``(language, engine, name)`` voices of a split (``"train"``, ``"val"`` or ``"test"``); installed MBROLA only."""
+    held = {v for table in HELD_OUT.values() for vs in table.values() for v in vs}
     out = []
-    if split == "val":
-        for lang, vs in VAL_VOICES.items():
+    if split in HELD_OUT:
+        for lang, vs in HELD_OUT[split].items():
             for v in vs:
                 eng, name = v.split(":")
                 if eng == "espeak" or ph.mbrola_voice_path(name):
@@ -176,15 +183,16 @@ def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, sh
 
     out = Path(out)
     stats = {}
-    for split in ("train", "val"):
+    for split in ("train", "val", "test"):
         vs = voices(split)
         if not vs:
             raise PerfcapError(f"no voices for the {split} split (is espeak-ng installed?)")
-        n = n_train if split == "train" else n_val_per_voice * len(vs)
+        n = n_train if split == "train" else n_val_per_voice * len(vs)  # test: as many per voice as val
         (out / split).mkdir(parents=True, exist_ok=True)
-        rng = random.Random(seed + (0 if split == "train" else 1))
+        rng = random.Random(seed + {"train": 0, "val": 1, "test": 2}[split])
         texts = {lang: sentences(lang, seed=seed) for lang in ESPEAK_LANGS}
-        # disjoint sentences: val uses the last 10 %
+        # sentences disjoint from training: the held-out splits draw from the first 10 % (val and test differ
+        # by voice, and by seed)
         for lang, t in texts.items():
             k = max(1, len(t) // 10)
             texts[lang] = t[k:] if split == "train" else t[:k]
@@ -204,7 +212,7 @@ def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, sh
                 tries += 1
                 if tries > 20 * m:
                     raise PerfcapError(f"speech data: synthesis keeps failing for the {split} voices")
-                if split == "val":
+                if split != "train":
                     lang, eng, v = vs[(s * shard_size + tries) % len(vs)]
                 else:
                     lang, eng, v = _draw_voice(vs, srng)

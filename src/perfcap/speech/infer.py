@@ -31,8 +31,8 @@ DEFAULT_MODEL = REPO_ROOT / "models" / "speech" / "speech_unet.pt"
 FEATURE_CHUNK = 60 * SR
 
 
-@functools.lru_cache(maxsize=4)
-def get_model(path: str | None = None) -> UNet1D:
+def load_model(path: str | Path | None = None) -> UNet1D:
+    """A fresh copy of a speech model (the shipped one by default); one clear error for a missing or foreign file."""
     p = Path(path) if path else DEFAULT_MODEL
     if not p.is_file():
         raise PerfcapError(f"speech model not found: {p} (train one with `perfcap speech train`)")
@@ -41,6 +41,12 @@ def get_model(path: str | None = None) -> UNet1D:
     except Exception as e:  # corrupt or foreign file
         raise PerfcapError(f"{p}: not a perfcap speech model ({type(e).__name__}: {str(e)[:100]})") from None
     return m
+
+
+@functools.lru_cache(maxsize=4)
+def get_model(path: str | None = None) -> UNet1D:
+    """:func:`load_model`, cached for inference (do not train the returned model)."""
+    return load_model(path)
 
 
 def features_streamed(audio: np.ndarray) -> np.ndarray:

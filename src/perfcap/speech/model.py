@@ -7,8 +7,17 @@
 The first step folds pairs of 10 ms frames into channels (``fold`` = 2: ``[B, 78, T/2]``) and the output
 conv unfolds them back (``2 * C`` channels -> ``[B, C, T]``), so the U-Net runs at 50 Hz for half the cost
 while the curves keep the 10 ms grid. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time at each level, so the bottleneck
-sees about +-1 s of audio; the skips keep the 10 ms detail. The input is normalised by the training set's
-feature mean/std (buffers in the model). Output: sigmoid, 0..1 per control.
+sees about +-1 s of audio; the skips keep the 10 ms detail. Output: sigmoid, 0..1 per control.
+
+Input normalisation, in the forward pass so every caller (animate, evaluate, train, finetune) gets the same:
+
+- ``norm="cmvn"`` (channel and speaker normalisation, :func:`local_cmvn`): over a sliding window of
+  ``norm_window`` frames (2 s), the cepstra c1..c12 lose their loudness-weighted local mean (a microphone's or
+  a room's colouring is a constant added to the cepstrum; so is much of a speaker's timbre) and the log energy
+  c0 is taken relative to the window's loudest frame (gain). The window is local, not the whole utterance, so a
+  one-hour file streams in chunks and gives the same result as a whole pass (the chunk margin covers it).
+- then the training set's feature mean/std (buffers in the model), for both settings (``"global"``: only this,
+  the first shipped model's).
 """
 
 from __future__ import annotations
@@ -28,6 +37,31 @@ class UNetConfig:
     kernel: int = 5
     dropout: float = 0.1
     fold: int = 2
+    norm: str = "global"  # "global" or "cmvn"
+    norm_window: int = 201  # frames (100 Hz) of the cmvn window
+
+
+# frames within this of the window's loudest frame count as speech for the local mean: 30 dB in the natural
+# log of energy that c0 holds
+SPEECH_RANGE = 3.0 * 2.302585
+
+
+def local_cmvn(feats: torch.Tensor, window: int) -> torch.Tensor:
+    """Channel/speaker normalisation of raw features ``[B, T, 39]`` over a sliding ``window`` (frames, odd).
+
+    c0 (log energy) minus the window's maximum; c1..c12 minus their mean over the window's speech frames
+    (within :data:`SPEECH_RANGE` of its loudest); deltas unchanged (differences are already offset-free).
+    """
+    x = feats.transpose(1, 2)  # [B, 39, T]
+    h = window // 2
+    c0 = x[:, :1]
+    peak = F.max_pool1d(c0, window, stride=1, padding=h)
+    w = (c0 > peak - SPEECH_RANGE).to(x.dtype)
+    ceps = x[:, 1:13]
+    num = F.avg_pool1d(ceps * w, window, stride=1, padding=h, count_include_pad=True)
+    den = F.avg_pool1d(w, window, stride=1, padding=h, count_include_pad=True)
+    ceps = ceps - num / den.clamp_min(1e-6)
+    return torch.cat([c0 - peak, ceps, x[:, 13:]], 1).transpose(1, 2)
 
 
 class Block(nn.Module):
@@ -65,6 +99,8 @@ class UNet1D(nn.Module):
         """``feats`` ``[B, T, 39]`` (raw features) -> curves ``[B, T, n_out]`` in 0..1."""
         T = feats.shape[1]
         B, f = feats.shape[0], self.cfg.fold
+        if self.cfg.norm == "cmvn":
+            feats = local_cmvn(feats, self.cfg.norm_window)
         x = ((feats - self.mean) / self.std).transpose(1, 2)
         pad = (-T) % self.stride
         if pad:
@@ -95,8 +131,10 @@ def save(model: UNet1D, path, extra: dict | None = None, half: bool = True) -> N
 
 
 def load(path, map_location: str = "cpu") -> tuple[UNet1D, dict]:
-    """Load a model saved by :func:`save` (weights cast back to fp32), eval mode."""
-    ck = torch.load(path, map_location=map_location, weights_only=False)
+    """Load a model saved by :func:`save` (weights cast back to fp32), eval mode.
+
+    ``weights_only``: the file holds tensors and plain data only, so nothing in it can run code on load."""
+    ck = torch.load(path, map_location=map_location, weights_only=True)
     cfg = dict(ck["config"])
     cfg["widths"] = tuple(cfg["widths"])
     m = UNet1D(UNetConfig(**cfg))

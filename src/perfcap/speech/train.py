@@ -1,16 +1,24 @@
-"""Training the U-Net on cached TTS data (see :mod:`perfcap.speech.data`), nanoGPT style: one loop.
+"""Training the U-Net on cached speech data (see :mod:`perfcap.speech.data`), nanoGPT style: one loop.
 
-Each step draws ``batch`` random crops of ``crop_s`` seconds from the training utterances and augments them
-on the fly, on the audio, before the features are computed:
+Each step draws ``batch`` random crops of ``crop_s`` seconds from the training utterances (real and neural-TTS
+ones drawn with probability ``real_share``, see :func:`group_of`) and augments them on the fly, on the audio,
+before the features are computed (:func:`augment`): what real recordings have and TTS lacks.
 
-- speed (tempo) 0.8..1.25x by resampling; the target curves are re-timed by the same factor;
-- loudness -20..+6 dB; additive white or pink noise at 5..40 dB SNR; room reverberation (a synthetic
-  exponentially decaying impulse response, RT60 0.15..0.9 s, mixed with the dry signal);
-- pitch: drawn at generation time (espeak-ng pitch/range, mbrola ``-f``); the speed change also shifts it.
+- speed (tempo) 0.8..1.25x by resampling, which moves pitch and formants (vocal-tract length) with it; the
+  target curves are re-timed by the same factor;
+- microphone colouring (random peaking/shelving EQ, +-9 dB), band limits (telephone 300-3400 Hz, or a
+  low-pass 3.5..7 kHz) and codecs (8 kHz mu-law), loudness -20..+6 dB;
+- room reverberation (a synthetic exponentially decaying impulse response, RT60 0.15..0.9 s);
+- background noise at 0..30 dB SNR: white, pink, or babble (other training utterances mixed down).
 
-Loss: L1 on all controls (jawOpen x3, mouthClose x2) plus L1 on the frame-to-frame velocity.
+Loss (:func:`loss_fn`): each control's error divided by that control's spread in the training targets, so a
+control that is small most of the time weighs as much as ``jawOpen``; squared error (whose optimum is the mean)
+beside L1 (whose optimum is the median: 0 for a control that is 0 most of the time, which is how the first
+model lost ``mouthClose``, ``mouthPress`` and ``mouthRoll``); the lip aperture's own error, weighted up on the
+frames where the rules shut the lips; frame-to-frame velocity.
+
 Checkpoints (model, optimiser, step, RNG) every ``ckpt_every`` steps to ``out/ckpt.pt``; ``resume=True``
-continues from it. The best validation jawOpen correlation is kept as ``out/best.pt``.
+continues from it. The best validation score (:func:`val_score`) is kept as ``out/best.pt``.
 """
 
 from __future__ import annotations
@@ -23,13 +31,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.signal import fftconvolve
+from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 
 from perfcap.errors import PerfcapError
 from perfcap.speech import data as data_mod
-from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS
+from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, base_columns
 from perfcap.speech.features import FPS, HOP, N_FEATURES, SR, mfcc
-from perfcap.speech.model import UNet1D, UNetConfig, save
+from perfcap.speech.model import UNet1D, UNetConfig, local_cmvn, save
 
 
 @dataclass
@@ -48,10 +56,16 @@ class TrainConfig:
     threads: int = 1
     bf16: bool = False
     widths: tuple[int, ...] = (64, 96, 128, 160)
+    norm: str = "cmvn"  # feature normalisation in the model: "cmvn" (local, per utterance) or "global"
+    loss: str = "balanced"  # "balanced" (per-control scale, L1 + L2, lip aperture) or "l1" (the first model's)
+    real_share: float = 0.3  # share of crops drawn from real and neural-TTS utterances (when there are any)
     aug: bool = True
     p_speed: float = 0.7
     p_noise: float = 0.5
     p_reverb: float = 0.35
+    p_mic: float = 0.5
+    p_band: float = 0.3
+    snr_db: tuple[float, float] = (0.0, 30.0)
     extra: dict = field(default_factory=dict)
 
 
@@ -73,20 +87,72 @@ def room_ir(rng: np.random.Generator, rt60: float) -> np.ndarray:
     return ir / np.sqrt((ir ** 2).sum())
 
 
-def augment(audio: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> np.ndarray:
-    """Loudness, noise and reverberation on 16 kHz audio ``[samples]`` (same length out)."""
+def peaking_eq(x: np.ndarray, f0_hz: float, gain_db: float, q: float) -> np.ndarray:
+    """One peaking biquad (RBJ cookbook) on 16 kHz ``x`` ``[samples]``: a microphone's or a room's bump."""
+    a_ = 10 ** (gain_db / 40)
+    w0 = 2 * np.pi * f0_hz / SR
+    alpha = np.sin(w0) / (2 * q)
+    b = np.array([1 + alpha * a_, -2 * np.cos(w0), 1 - alpha * a_])
+    a = np.array([1 + alpha / a_, -2 * np.cos(w0), 1 - alpha / a_])
+    return lfilter(b / a[0], a / a[0], x)
+
+
+def mic_colour(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Random microphone colouring: 2-4 peaking filters (100 Hz..6 kHz, +-9 dB) and a gentle tilt."""
+    for _ in range(int(rng.integers(2, 5))):
+        x = peaking_eq(x, float(np.exp(rng.uniform(np.log(100), np.log(6000)))), rng.uniform(-9, 9),
+                       rng.uniform(0.5, 2.5))
+    return lfilter([1.0, -rng.uniform(-0.5, 0.9)], [1.0], x)  # pre-emphasis-like tilt, either way
+
+
+def band_limit(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A telephone line (300-3400 Hz through 8 kHz mu-law) or a low-pass at 3.5..7 kHz."""
+    if rng.random() < 0.5:
+        y = sosfilt(butter(4, [300, 3400], "bandpass", fs=SR, output="sos"), x)
+        y8 = resample_poly(y, 1, 2)
+        peak = np.abs(y8).max() + 1e-9
+        mu = 255.0
+        q = np.round(np.sign(y8 / peak) * np.log1p(mu * np.abs(y8 / peak)) / np.log1p(mu) * 127) / 127
+        y8 = np.sign(q) * np.expm1(np.abs(q) * np.log1p(mu)) / mu * peak
+        return resample_poly(y8, 2, 1)[: len(x)]
+    return sosfilt(butter(6, rng.uniform(3500, 7000), "lowpass", fs=SR, output="sos"), x)
+
+
+def augment(audio: np.ndarray, rng: np.random.Generator, cfg: TrainConfig,
+            babble: list[np.ndarray] | None = None) -> np.ndarray:
+    """Microphone, band limit, codec, reverberation, loudness and noise on 16 kHz ``audio`` ``[samples]``
+    (same length out). ``babble``: other utterances' audio to mix down as background speech."""
     x = audio.astype(np.float64)
+    if rng.random() < cfg.p_mic:
+        x = mic_colour(x, rng)
     if rng.random() < cfg.p_reverb:
         wet = fftconvolve(x, room_ir(rng, rng.uniform(0.15, 0.9)))[: len(x)]
         mix = rng.uniform(0.3, 1.0)
         x = (1 - mix) * x + mix * wet * (np.abs(x).max() / (np.abs(wet).max() + 1e-9))
+    if rng.random() < cfg.p_band:
+        x = band_limit(x, rng)
     x = x * 10 ** (rng.uniform(-20, 6) / 20)
     if rng.random() < cfg.p_noise:
-        noise = rng.standard_normal(len(x)) if rng.random() < 0.5 else pink_noise(len(x), rng)
+        kind = rng.random()
+        if babble and kind < 0.3:  # background talkers: 2-5 other utterances, far away
+            noise = np.zeros(len(x))
+            for _ in range(int(rng.integers(2, 6))):
+                b = babble[int(rng.integers(len(babble)))]
+                o = int(rng.integers(0, max(1, len(b) - len(x))))
+                seg = b[o:o + len(x)].astype(np.float64)
+                noise[: len(seg)] += seg
+            noise /= noise.std() + 1e-9
+        elif kind < 0.65:
+            noise = rng.standard_normal(len(x))
+        else:
+            noise = pink_noise(len(x), rng)
         p_sig = np.mean(x ** 2) + 1e-10
-        snr = rng.uniform(5, 40)
+        snr = rng.uniform(*cfg.snr_db)
         x = x + noise * np.sqrt(p_sig / 10 ** (snr / 10))
-    return np.clip(x, -1, 1).astype(np.float32)
+    peak = np.abs(x).max()
+    if peak > 1:  # a recording that clipped would have been set lower: keep the shape, not the clipping
+        x = x / peak
+    return x.astype(np.float32)
 
 
 def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -115,15 +181,69 @@ def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator) -> tu
     return out.astype(np.float32), curves.astype(np.float32)
 
 
-def make_batch(utts: list[dict], cfg: TrainConfig, rng: np.random.Generator, aug: bool = True):
+REAL_ENGINES = ("piper", "fsdd", "librispeech", "recording", "lines")
+
+
+def group_of(meta: dict) -> str:
+    """``"real"`` for real recordings and neural TTS (voices closer to a person's), else ``"synthetic"``."""
+    return "real" if meta.get("real") or meta.get("engine") in REAL_ENGINES else "synthetic"
+
+
+def join_short(utts: list[dict], min_frames: int = 300) -> list[dict]:
+    """Consecutive utterances of the same voice joined until each lasts ``min_frames`` (100 Hz), so a crop of
+    isolated words (FSDD's digits) is not mostly padding. Each piece is cut to whole 10 ms frames first, so the
+    joined curves stay on the joined audio's frame grid."""
+    out: list[dict] = []
+    run: list[dict] = []
+
+    def flush() -> None:
+        if not run:
+            return
+        if len(run) == 1:
+            out.append(run[0])
+        else:
+            a = np.concatenate([u["audio"][: (len(u["audio"]) // HOP) * HOP] for u in run])
+            c = np.concatenate([u["curves"][: len(u["audio"]) // HOP] for u in run])
+            c = np.concatenate([c, c[-1:]])  # frames = samples // HOP + 1
+            out.append({"audio": a, "curves": c, "meta": {**run[0]["meta"], "joined": len(run)}})
+        run.clear()
+
+    for u in utts:
+        if run and (u["meta"].get("voice") != run[0]["meta"].get("voice")
+                    or u["meta"].get("engine") != run[0]["meta"].get("engine")):
+            flush()
+        run.append(u)
+        if sum(len(x["curves"]) for x in run) >= min_frames:
+            flush()
+    flush()
+    return out
+
+
+def draw_weights(utts: list[dict], real_share: float) -> np.ndarray:
+    """Sampling probabilities ``[len(utts)]``: ``real_share`` of the draws go to the real group (when it is
+    not empty), each utterance within its group weighted by its length."""
+    real = np.array([group_of(u["meta"]) == "real" for u in utts])
+    dur = np.array([len(u["curves"]) for u in utts], np.float64)
+    w = np.zeros(len(utts))
+    for mask, share in ((real, real_share), (~real, 1 - real_share)):
+        if mask.any():
+            w[mask] = share * dur[mask] / dur[mask].sum()
+    return w / w.sum()
+
+
+def make_batch(utts: list[dict], cfg: TrainConfig, rng: np.random.Generator, aug: bool = True,
+               p: np.ndarray | None = None):
+    """Features ``[batch, frames, 39]`` and targets ``[batch, frames, N_CONTROLS]`` of random crops."""
     n_frames = int(cfg.crop_s * FPS)
     feats, targets = [], []
-    for _ in range(cfg.batch):
-        u = utts[int(rng.integers(len(utts)))]
+    idx = rng.choice(len(utts), cfg.batch, p=p)
+    babble = [utts[int(i)]["audio"] for i in rng.integers(0, len(utts), 6)] if aug else None
+    for i in idx:
+        u = utts[int(i)]
         speed = rng.uniform(0.8, 1.25) if aug and rng.random() < cfg.p_speed else 1.0
         a, c = crop(u, n_frames, speed, rng)
         if aug:
-            a = augment(a, rng, cfg)
+            a = augment(a, rng, cfg, babble)
         f = mfcc(a)[:n_frames]
         feats.append(f)
         targets.append(c)
@@ -134,13 +254,35 @@ def make_batch(utts: list[dict], cfg: TrainConfig, rng: np.random.Generator, aug
 _W = torch.ones(N_CONTROLS)
 _W[INDEX["jawOpen"]] = 3.0
 _W[INDEX["mouthClose"]] = 2.0
+_JAW, _CLOSE = INDEX["jawOpen"], INDEX["mouthClose"]
+_OPENERS = base_columns("mouthLowerDown") + base_columns("mouthUpperUp")
 
 
-def loss_fn(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L1 (weighted) + 0.5 * L1 of velocities; ``[B, T, C]`` each."""
-    l1 = ((pred - target).abs() * _W).mean()
-    vel = ((pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])).abs().mean() * 0.5 * FPS / 10
-    return l1 + vel
+def lip_aperture_torch(c: torch.Tensor) -> torch.Tensor:
+    """:func:`perfcap.speech.controls.lip_aperture` of curves ``[..., N_CONTROLS]`` -> ``[...]``."""
+    return torch.relu(c[..., _JAW] - c[..., _CLOSE]) + 0.3 * c[..., _OPENERS].mean(-1) * 2
+
+
+def control_scale(utts: list[dict], n: int = 400) -> torch.Tensor:
+    """Each control's spread in the training targets ``[N_CONTROLS]``: its std, floored at 0.02 so a control
+    the rules never drive does not get a huge weight."""
+    c = np.concatenate([u["curves"].astype(np.float32) for u in utts[:n]])
+    return torch.from_numpy(np.maximum(c.std(0), 0.02).astype(np.float32))
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, scale: torch.Tensor | None = None,
+            kind: str = "balanced") -> torch.Tensor:
+    """Curves ``[B, T, C]`` each. ``"l1"``: weighted L1 + velocity L1 (the first model's loss). ``"balanced"``:
+    per-control scaled L1 + L2 (jawOpen x3, mouthClose x2), lip-aperture L1 (x10 on the frames where the rules shut the lips), velocity."""
+    vel = ((pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])).abs()
+    if kind == "l1":
+        return ((pred - target).abs() * _W).mean() + vel.mean() * 0.5 * FPS / 10
+    e = (pred - target) / scale
+    per = (e.abs() + 0.5 * e * e) * _W  # jawOpen and mouthClose still count most
+    ap_t = lip_aperture_torch(target)
+    shut = (target[..., _CLOSE] > 0.02) & (ap_t < 0.03)  # the rules' closures (p, b, m)
+    ap = (lip_aperture_torch(pred) - ap_t).abs() * (1 + 9 * shut.float()) / 0.05
+    return 0.1 * per.mean() + 0.05 * ap.mean() + (vel / scale).mean() * 0.02 * FPS / 10
 
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float:
@@ -149,61 +291,124 @@ def pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float((a * b).sum() / d) if d > 0 else float("nan")
 
 
+def closures_shut(pred: np.ndarray, phones: list[dict], fraction: float = 0.25) -> tuple[int, int]:
+    """``(shut, total)`` bilabial closures of one utterance: the lip aperture of ``pred`` ``[frames, C]``
+    (100 Hz) falls under ``fraction`` of its vowels' p90 aperture within the p/b/m segment +- 1 frame."""
+    from perfcap.speech.controls import lip_aperture
+    from perfcap.speech.rules import classify
+
+    ap = lip_aperture(pred)
+    segs = [(p["start"], p["end"], classify(p["symbol"])) for p in phones]
+    vow = np.zeros(len(ap), bool)
+    for s0, s1, cls in segs:
+        if cls and cls[0] not in _CONSONANT_CLASSES:
+            vow[int(s0 * FPS):int(s1 * FPS) + 1] = True
+    peak = max(float(np.percentile(ap[vow], 90)) if vow.any() else 0.0, 0.05)
+    shut = total = 0
+    for s0, s1, cls in segs:
+        if cls and cls[0] in ("bilabial", "nasal_bilabial"):
+            f0, f1 = max(0, int(round(s0 * FPS)) - 1), min(len(ap), int(round(s1 * FPS)) + 2)
+            if f1 > f0:
+                total += 1
+                shut += int(ap[f0:f1].min() < fraction * peak)
+    return shut, total
+
+
+_CONSONANT_CLASSES = {"sil", "bilabial", "nasal_bilabial", "labiodental", "dental", "alveolar", "sibilant",
+                      "lateral", "rhotic_tap", "rhotic_en", "uvular", "postalveolar", "palatal", "velar",
+                      "glottal", "w"}
+
+
+def val_key(meta: dict) -> str:
+    """Validation group: the language of synthetic voices, else the engine (``piper``, ``fsdd``, ...)."""
+    return meta["language"] if group_of(meta) == "synthetic" else meta.get("engine", "real")
+
+
 @torch.no_grad()
 def quick_eval(model: UNet1D, val: list[dict], max_utts: int = 120) -> dict:
-    """Per-language jawOpen r and mean MAE on (a subset of) the held-out utterances, no augmentation."""
+    """Per validation group (:func:`val_key`): jawOpen r, mean r over the controls the rules drive, and the
+    bilabial closures shut, on up to ``max_utts // 3`` held-out utterances of each group."""
     model.eval()
     res: dict[str, list] = {}
-    for u in val[:max_utts]:
+    per_key: dict[str, int] = {}
+    for u in val:
+        key = val_key(u["meta"])
+        per_key[key] = per_key.get(key, 0) + 1
+        if per_key[key] > max_utts // 3:
+            continue
         f = torch.from_numpy(mfcc(u["audio"].astype(np.float32) / 32768.0))[None]
         p = model(f)[0].numpy()
         t = u["curves"].astype(np.float32)
         n = min(len(p), len(t))
-        res.setdefault(u["meta"]["language"], []).append((p[:n], t[:n]))
+        res.setdefault(key, []).append((p[:n], t[:n], closures_shut(p[:n], u["meta"].get("phones", []))))
     out = {}
-    for lang, pairs in res.items():
-        P = np.concatenate([p for p, _ in pairs])
-        T = np.concatenate([t for _, t in pairs])
-        out[lang] = {"jawOpen_r": round(pearson(P[:, INDEX["jawOpen"]], T[:, INDEX["jawOpen"]]), 4),
-                     "mae": round(float(np.abs(P - T).mean()), 4)}
+    for key, items in res.items():
+        P = np.concatenate([p for p, _, _ in items])
+        T = np.concatenate([t for _, t, _ in items])
+        driven = [i for i in range(N_CONTROLS) if T[:, i].std() > 0.01]
+        shut, total = (sum(c[k] for _, _, c in items) for k in (0, 1))
+        out[key] = {"jawOpen_r": round(pearson(P[:, INDEX["jawOpen"]], T[:, INDEX["jawOpen"]]), 4),
+                    "driven_r": round(float(np.mean([pearson(P[:, i], T[:, i]) for i in driven])), 4),
+                    "closures": round(shut / total, 4) if total else None,
+                    "mae": round(float(np.abs(P - T).mean()), 4)}
     model.train()
     return out
 
 
+def val_score(ev: dict) -> float:
+    """Checkpoint choice: mean over groups of (jawOpen r + mean driven r + closures shut) / 3."""
+    return float(np.mean([(v["jawOpen_r"] + v["driven_r"] + (v["closures"] if v["closures"] is not None
+                                                               else v["driven_r"])) / 3 for v in ev.values()]))
+
+
 # ------------------------------------------------------------------------------------- the loop
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path:
-    """Train; returns the path of the best checkpoint (``out/best.pt``)."""
+def new_model(cfg: TrainConfig, train_utts: list[dict], rng: np.random.Generator) -> UNet1D:
+    """A fresh U-Net whose feature mean/std come from un-augmented training utterances."""
+    model = UNet1D(UNetConfig(n_in=N_FEATURES, n_out=N_CONTROLS, widths=tuple(cfg.widths), norm=cfg.norm))
+    pick = rng.choice(len(train_utts), min(300, len(train_utts)), replace=False)
+    fs = [torch.from_numpy(mfcc(train_utts[i]["audio"].astype(np.float32) / 32768.0))[None] for i in pick]
+    if cfg.norm == "cmvn":
+        fs = [local_cmvn(f, model.cfg.norm_window) for f in fs]
+    fs = torch.cat([f[0] for f in fs]).numpy()
+    model.mean.copy_(torch.from_numpy(fs.mean(0)))
+    model.std.copy_(torch.from_numpy(fs.std(0) + 1e-3))
+    return model
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_utts: list[dict] | None = None,
+          val_utts: list[dict] | None = None, init: UNet1D | None = None) -> Path:
+    """Train; returns the path of the best checkpoint (``out/best.pt``).
+
+    By default the utterances are ``cfg.data``'s train and val splits and the model starts fresh; fine-tuning
+    passes its own utterances and ``init`` (a loaded model, whose normalisation is kept).
+    """
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_utts = data_mod.load_split(cfg.data, "train")
-    val_utts = data_mod.load_split(cfg.data, "val")
+    train_utts = join_short(train_utts if train_utts is not None else data_mod.load_split(cfg.data, "train"))
+    val_utts = val_utts if val_utts is not None else data_mod.load_split(cfg.data, "val")
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
-    # interleave val languages so a subset covers all of them
+    # interleave val groups so a subset covers all of them
     rs = np.random.default_rng(1)
     val_utts = [val_utts[i] for i in rs.permutation(len(val_utts))]
+    p_draw = draw_weights(train_utts, cfg.real_share)
+    scale = control_scale([train_utts[i] for i in rs.permutation(len(train_utts))])
 
-    model = UNet1D(UNetConfig(n_in=N_FEATURES, n_out=N_CONTROLS, widths=tuple(cfg.widths)))
+    model = init if init is not None else new_model(cfg, train_utts, rng)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best, history = 0, -1.0, []
     ck_path = out / "ckpt.pt"
     if resume:
         if not ck_path.exists():
             raise PerfcapError(f"nothing to resume: {ck_path} not found")
-        ck = torch.load(ck_path, weights_only=False)
+        ck = torch.load(ck_path, weights_only=True)  # tensors and plain data only
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step, best, history = ck["step"], ck["best"], ck["history"]
         rng.bit_generator.state = ck["rng"]
-    else:
-        # feature normalisation from un-augmented training crops
-        fs = np.concatenate([mfcc(train_utts[i]["audio"].astype(np.float32) / 32768.0)
-                             for i in rng.choice(len(train_utts), min(300, len(train_utts)), replace=False)])
-        model.mean.copy_(torch.from_numpy(fs.mean(0)))
-        model.std.copy_(torch.from_numpy(fs.std(0) + 1e-3))
 
     def lr_at(s: int) -> float:
         if s < cfg.warmup:
@@ -223,10 +428,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     while step < cfg.steps:
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
-        x, y = make_batch(train_utts, cfg, rng, aug=cfg.aug)
+        x, y = make_batch(train_utts, cfg, rng, aug=cfg.aug, p=p_draw)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             pred = model(x)
-        loss = loss_fn(pred.float(), y)
+        loss = loss_fn(pred.float(), y, scale, cfg.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -237,9 +442,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
         bar.set_postfix(loss=f"{run_loss:.4f}", lr=f"{lr_at(step):.1e}")
         if step % cfg.eval_every == 0 or step == cfg.steps:
             ev = quick_eval(model, val_utts)
-            history.append({"step": step, "loss": round(run_loss, 5), "val": ev, "time_s": round(time.time() - t0, 1)})
+            score = val_score(ev)
+            history.append({"step": step, "loss": round(run_loss, 5), "val": ev, "score": round(score, 4),
+                            "time_s": round(time.time() - t0, 1)})
             bar.write(json.dumps(history[-1]))
-            score = float(np.mean([v["jawOpen_r"] for v in ev.values()]))
             if score > best:
                 best = score
                 save(model, out / "best.pt", extra={"step": step, "val": ev, "train_config": asdict(cfg),
