@@ -18,7 +18,7 @@ def test_shipped_model_small_and_loads():
 
 def test_chunked_prediction_equals_whole():
     # both normalisations: the local cmvn window must sit inside the chunk margin
-    for norm in ("global", "cmvn"):
+    for norm in ("global", "cmvn", "both"):
         torch.manual_seed(0)
         m = UNet1D(UNetConfig(widths=(16, 24, 32, 40), norm=norm))
         m.eval()

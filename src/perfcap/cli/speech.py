@@ -25,6 +25,10 @@ def cmd_generate(a) -> int:
     from perfcap.speech import data
 
     stats = data.generate(a.out, n_train=a.n_train, n_val_per_voice=a.n_val_per_voice, seed=a.seed)
+    if a.real:
+        from perfcap.speech import realdata
+
+        stats["real"] = realdata.generate_real(a.out, a.n_piper_train, a.n_piper_val, a.n_piper_test, a.seed)
     print(json.dumps({"out": a.out, **stats}))
     return 0
 
@@ -184,6 +188,11 @@ def register(subparsers) -> None:
     p.add_argument("--n-train", type=int, default=3000)
     p.add_argument("--n-val-per-voice", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
+                   help="also the real voices: FSDD (aligned), the Piper neural voice, the real test clips (default: %(default)s)")
+    p.add_argument("--n-piper-train", type=int, default=600, help="Piper utterances for training (default: %(default)s)")
+    p.add_argument("--n-piper-val", type=int, default=40, help="(default: %(default)s)")
+    p.add_argument("--n-piper-test", type=int, default=40, help="(default: %(default)s)")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("train", help="train the U-Net on generated data")
@@ -198,8 +207,8 @@ def register(subparsers) -> None:
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--no-aug", action="store_true")
-    p.add_argument("--norm", choices=("cmvn", "global"), default="cmvn",
-                   help="feature normalisation in the model: local per-utterance cmvn, or the training set's only (default: %(default)s)")
+    p.add_argument("--norm", choices=("cmvn", "both", "global"), default="cmvn",
+                   help="feature normalisation in the model: local cmvn, raw + cmvn side by side, or the training set's only (default: %(default)s)")
     p.add_argument("--loss", choices=("balanced", "l1"), default="balanced",
                    help="balanced: per-control scale, L1+L2, lip aperture; l1: the first model's (default: %(default)s)")
     p.add_argument("--real-share", type=float, default=0.3,

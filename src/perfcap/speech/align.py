@@ -88,7 +88,7 @@ def align_pocketsphinx(audio: np.ndarray, text: str) -> list[ph.Phone]:
     except RuntimeError as e:
         raise PerfcapError(f"forced alignment failed: the transcript does not match the audio ({e})") from None
     segs = [(s.word, s.start_frame, s.end_frame) for s in (dec.seg() or [])]
-    if not any(w in words for w, _, _ in segs):
+    if not any(w.split("(")[0] in words for w, _, _ in segs):  # zero(2): an alternative pronunciation
         raise PerfcapError("forced alignment failed: the transcript does not match the audio")
     try:
         dec.set_alignment()

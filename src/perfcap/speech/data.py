@@ -166,7 +166,7 @@ def synth_utterance(language: str, engine: str, voice: str, text: str, rng: rand
 def write_shard(path: Path, utts: list[Utterance]) -> None:
     a = [np.clip(u.audio * 32767, -32768, 32767).astype(np.int16) for u in utts]
     c = [u.curves.astype(np.float16) for u in utts]
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_name("partial_" + path.name)  # not a shard_*.npz that load_split would read half-written
     np.savez(tmp, audio=np.concatenate(a), audio_off=np.cumsum([0] + [len(x) for x in a]),
              curves=np.concatenate(c), curve_off=np.cumsum([0] + [len(x) for x in c]),
              meta=np.array(json.dumps([u.meta for u in utts])))

@@ -16,7 +16,10 @@ Input normalisation, in the forward pass so every caller (animate, evaluate, tra
   a room's colouring is a constant added to the cepstrum; so is much of a speaker's timbre) and the log energy
   c0 is taken relative to the window's loudest frame (gain). The window is local, not the whole utterance, so a
   one-hour file streams in chunks and gives the same result as a whole pass (the chunk margin covers it).
-- then the training set's feature mean/std (buffers in the model), for both settings (``"global"``: only this,
+- ``norm="both"``: the raw features and the cmvn'd static cepstra side by side (39 + 13 channels), so the
+  network can read a channel-free spectrum for speech and still hear what a long stationary sound (a scream, a
+  sustained vowel) is, which cmvn alone subtracts away.
+- then the training set's feature mean/std (buffers in the model), for every setting (``"global"``: only this,
   the first shipped model's).
 """
 
@@ -37,7 +40,7 @@ class UNetConfig:
     kernel: int = 5
     dropout: float = 0.1
     fold: int = 2
-    norm: str = "global"  # "global" or "cmvn"
+    norm: str = "global"  # "global", "cmvn" or "both"
     norm_window: int = 201  # frames (100 Hz) of the cmvn window
 
 
@@ -83,12 +86,21 @@ class UNet1D(nn.Module):
         super().__init__()
         self.cfg = cfg
         w, k = cfg.widths, cfg.kernel
-        self.register_buffer("mean", torch.zeros(cfg.n_in))
-        self.register_buffer("std", torch.ones(cfg.n_in))
-        self.inc = Block(cfg.n_in * cfg.fold, w[0], k)
+        n_feat = cfg.n_in + 13 if cfg.norm == "both" else cfg.n_in
+        self.register_buffer("mean", torch.zeros(n_feat))
+        self.register_buffer("std", torch.ones(n_feat))
+        self.inc = Block(n_feat * cfg.fold, w[0], k)
         self.downs = nn.ModuleList(Block(w[i], w[i + 1], k, cfg.dropout) for i in range(len(w) - 1))
         self.ups = nn.ModuleList(Block(w[i + 1] + w[i], w[i], k, cfg.dropout) for i in range(len(w) - 1))
         self.out = nn.Conv1d(w[0], cfg.n_out * cfg.fold, 1)
+
+    def normalise(self, feats: torch.Tensor) -> torch.Tensor:
+        """Raw features ``[B, T, 39]`` -> the network's input features before the mean/std (see the module doc)."""
+        if self.cfg.norm == "cmvn":
+            return local_cmvn(feats, self.cfg.norm_window)
+        if self.cfg.norm == "both":
+            return torch.cat([feats, local_cmvn(feats, self.cfg.norm_window)[..., :13]], -1)
+        return feats
 
     @property
     def stride(self) -> int:
@@ -99,8 +111,7 @@ class UNet1D(nn.Module):
         """``feats`` ``[B, T, 39]`` (raw features) -> curves ``[B, T, n_out]`` in 0..1."""
         T = feats.shape[1]
         B, f = feats.shape[0], self.cfg.fold
-        if self.cfg.norm == "cmvn":
-            feats = local_cmvn(feats, self.cfg.norm_window)
+        feats = self.normalise(feats)
         x = ((feats - self.mean) / self.std).transpose(1, 2)
         pad = (-T) % self.stride
         if pad:

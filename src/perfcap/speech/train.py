@@ -37,7 +37,7 @@ from perfcap.errors import PerfcapError
 from perfcap.speech import data as data_mod
 from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, base_columns
 from perfcap.speech.features import FPS, HOP, N_FEATURES, SR, mfcc
-from perfcap.speech.model import UNet1D, UNetConfig, local_cmvn, save
+from perfcap.speech.model import UNet1D, UNetConfig, save
 
 
 @dataclass
@@ -56,7 +56,7 @@ class TrainConfig:
     threads: int = 1
     bf16: bool = False
     widths: tuple[int, ...] = (64, 96, 128, 160)
-    norm: str = "cmvn"  # feature normalisation in the model: "cmvn" (local, per utterance) or "global"
+    norm: str = "cmvn"  # feature normalisation in the model: "cmvn" (local), "both" (raw + cmvn) or "global"
     loss: str = "balanced"  # "balanced" (per-control scale, L1 + L2, lip aperture) or "l1" (the first model's)
     real_share: float = 0.3  # share of crops drawn from real and neural-TTS utterances (when there are any)
     aug: bool = True
@@ -366,9 +366,9 @@ def new_model(cfg: TrainConfig, train_utts: list[dict], rng: np.random.Generator
     """A fresh U-Net whose feature mean/std come from un-augmented training utterances."""
     model = UNet1D(UNetConfig(n_in=N_FEATURES, n_out=N_CONTROLS, widths=tuple(cfg.widths), norm=cfg.norm))
     pick = rng.choice(len(train_utts), min(300, len(train_utts)), replace=False)
-    fs = [torch.from_numpy(mfcc(train_utts[i]["audio"].astype(np.float32) / 32768.0))[None] for i in pick]
-    if cfg.norm == "cmvn":
-        fs = [local_cmvn(f, model.cfg.norm_window) for f in fs]
+    with torch.no_grad():
+        fs = [model.normalise(torch.from_numpy(mfcc(train_utts[i]["audio"].astype(np.float32) / 32768.0))[None])
+              for i in pick]
     fs = torch.cat([f[0] for f in fs]).numpy()
     model.mean.copy_(torch.from_numpy(fs.mean(0)))
     model.std.copy_(torch.from_numpy(fs.std(0) + 1e-3))
