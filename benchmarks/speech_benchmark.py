@@ -62,6 +62,16 @@ def make_file(path: Path, minutes: float, rate: int) -> float:
     return n / rate
 
 
+def cpu_name() -> str:
+    """The CPU model and whether it has AMX (bf16 matmul fast) from /proc/cpuinfo: every figure names it."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown CPU"
+    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown CPU")
+    return f"{name} ({'AMX' if 'amx_bf16' in info else 'no AMX'})"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=60.0)
@@ -73,7 +83,8 @@ def main() -> None:
         t = time.perf_counter()
         dur = make_file(wav, a.minutes, a.rate)
         print(f"test file: {dur / 60:.1f} min, {a.rate} Hz mono, {wav.stat().st_size / 2**20:.0f} MB "
-              f"(made in {time.perf_counter() - t:.1f} s)")
+              f"(made in {time.perf_counter() - t:.1f} s); CPU: {cpu_name()}; model inference fp32 "
+              f"(bf16 autocast was slower for this small conv net, see the model card)")
         for th in a.threads:
             r = subprocess.run([sys.executable, "-c", CHILD, str(wav), str(th), str(Path(td) / "out.json")],
                                capture_output=True, text=True)
