@@ -6,7 +6,7 @@ import torch
 from perfcap.speech import audio, infer, phonemes, rules
 from perfcap.speech.controls import INDEX, lip_aperture
 from perfcap.speech.model import UNet1D, UNetConfig
-from perfcap.speech.train import pearson
+from perfcap.speech.evaluate import pearson
 
 
 def test_shipped_model_small_and_loads():
@@ -64,6 +64,22 @@ def test_jaw_follows_rules_on_heldout_voices():
         r = pearson(pred[:, INDEX["jawOpen"]], ref[:, INDEX["jawOpen"]])
         assert r > r_min, (voice, r)
         assert np.abs(pred - ref).mean() < 0.12
+
+
+def test_lips_shut_on_bilabials_of_heldout_voices():
+    # issue 9: the first model shut 2-5 % of p/b/m; the retrained one must shut most of them, from audio alone
+    from perfcap.speech.evaluate import closure_counts
+
+    shut = total = 0
+    for text, voice in (("Bob brought my mother a big map of Maple Bay.", "en-us+f4"),
+                        ("Pablo compra pan y membrillo para mamá.", "es+f4"),
+                        ("Pedro bebe um copo de limonada com a mãe.", "pt-br+m3")):
+        a, sr, ph = phonemes.espeak_synth(text, voice, rate=160)
+        a = audio.resample(a, sr)
+        pred = infer.gate(infer.predict(infer.features_streamed(a), infer.get_model()), a)
+        k, n = closure_counts(pred, ph)
+        shut, total = shut + k, total + n
+    assert total >= 15 and shut / total >= 0.75, (shut, total)
 
 
 def test_silence_gives_closed_still_mouth():

@@ -36,6 +36,7 @@ from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 from perfcap.errors import PerfcapError
 from perfcap.speech import data as data_mod
 from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, base_columns
+from perfcap.speech.evaluate import closure_counts, pearson, phones_of
 from perfcap.speech.features import FPS, HOP, N_FEATURES, SR, mfcc
 from perfcap.speech.model import UNet1D, UNetConfig, save
 
@@ -285,40 +286,6 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, scale: torch.Tensor | None
     return 0.1 * per.mean() + 0.05 * ap.mean() + (vel / scale).mean() * 0.02 * FPS / 10
 
 
-def pearson(a: np.ndarray, b: np.ndarray) -> float:
-    a, b = a - a.mean(), b - b.mean()
-    d = np.sqrt((a * a).sum() * (b * b).sum())
-    return float((a * b).sum() / d) if d > 0 else float("nan")
-
-
-def closures_shut(pred: np.ndarray, phones: list[dict], fraction: float = 0.25) -> tuple[int, int]:
-    """``(shut, total)`` bilabial closures of one utterance: the lip aperture of ``pred`` ``[frames, C]``
-    (100 Hz) falls under ``fraction`` of its vowels' p90 aperture within the p/b/m segment +- 1 frame."""
-    from perfcap.speech.controls import lip_aperture
-    from perfcap.speech.rules import classify
-
-    ap = lip_aperture(pred)
-    segs = [(p["start"], p["end"], classify(p["symbol"])) for p in phones]
-    vow = np.zeros(len(ap), bool)
-    for s0, s1, cls in segs:
-        if cls and cls[0] not in _CONSONANT_CLASSES:
-            vow[int(s0 * FPS):int(s1 * FPS) + 1] = True
-    peak = max(float(np.percentile(ap[vow], 90)) if vow.any() else 0.0, 0.05)
-    shut = total = 0
-    for s0, s1, cls in segs:
-        if cls and cls[0] in ("bilabial", "nasal_bilabial"):
-            f0, f1 = max(0, int(round(s0 * FPS)) - 1), min(len(ap), int(round(s1 * FPS)) + 2)
-            if f1 > f0:
-                total += 1
-                shut += int(ap[f0:f1].min() < fraction * peak)
-    return shut, total
-
-
-_CONSONANT_CLASSES = {"sil", "bilabial", "nasal_bilabial", "labiodental", "dental", "alveolar", "sibilant",
-                      "lateral", "rhotic_tap", "rhotic_en", "uvular", "postalveolar", "palatal", "velar",
-                      "glottal", "w"}
-
-
 def val_key(meta: dict) -> str:
     """Validation group: the language of synthetic voices, else the engine (``piper``, ``fsdd``, ...)."""
     return meta["language"] if group_of(meta) == "synthetic" else meta.get("engine", "real")
@@ -340,7 +307,7 @@ def quick_eval(model: UNet1D, val: list[dict], max_utts: int = 120) -> dict:
         p = model(f)[0].numpy()
         t = u["curves"].astype(np.float32)
         n = min(len(p), len(t))
-        res.setdefault(key, []).append((p[:n], t[:n], closures_shut(p[:n], u["meta"].get("phones", []))))
+        res.setdefault(key, []).append((p[:n], t[:n], closure_counts(p[:n], phones_of(u["meta"]))))
     out = {}
     for key, items in res.items():
         P = np.concatenate([p for p, _, _ in items])
