@@ -56,6 +56,14 @@ def test_refinement_brings_markers_closer(cmu_slice, tmp_path):
     assert med[True] < 60.0 and med[False] < 0.8 * med[True]
 
 
+def test_bvh_gz_output_is_gzip(cmu_slice, tmp_path):
+    path, _ = cmu_slice
+    out = tmp_path / "solved.bvh.gz"
+    assert main(["body", "solve", str(path), "-o", str(out), "--no-refine"]) == 0
+    assert out.read_bytes()[:2] == b"\x1f\x8b"  # the gzip magic, not plain text
+    assert read_bvh(out).num_frames == 240
+
+
 def test_solver_model_file_is_the_shipped_one():
     s = load_solver()
     assert DEFAULT_MODEL.stat().st_size < 50e6

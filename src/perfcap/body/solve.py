@@ -13,6 +13,7 @@ network as the marker configuration, and the bone lengths (limbs measured from t
 from __future__ import annotations
 
 import argparse
+import gzip
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -531,7 +532,9 @@ def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.n
     chans = bvh_layout(skel, solver.root_joint)
     used, errs, poses = 0, [], []
     out = Path(out)
-    with atomic_path(out, inputs) as tmp, open(tmp, "w") as fh:
+    # the suffix decides, as for write_bvh: .bvh.gz is gzip, streamed chunk by chunk like the plain text
+    opener = (lambda p: gzip.open(p, "wt", compresslevel=6)) if out.suffix == ".gz" else (lambda p: open(p, "w"))
+    with atomic_path(out, inputs) as tmp, opener(tmp) as fh:
         for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress,
                               refine=refine):
             part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
