@@ -47,13 +47,15 @@ def test_transcript_mismatch_and_bad_args(tmp_path, wav_line, capsys):
     for args, msg in (
         (["--transcript", "zebras quietly eat yellow lemons in Tokyo on weekends", "--lang", "es",
           "-o", tmp_path / "x.json"], "does not match"),
-        (["-o", wav_line], "refusing to write over the input"),
+        (["-o", wav_line, "--format", "json"], "refusing to write over the input"),
+        (["-o", tmp_path / "x.xyz"], "unknown output suffix '.xyz' (known: .json, .csv, .tsv"),
+        (["-o", tmp_path / "x.txt"], "unknown output suffix '.txt'"),
         (["-o", tmp_path / "x.json", "--model", wav_line], "not a perfcap speech model"),
     ):
         assert main(["speech", "animate", str(wav_line), *map(str, args)]) == 2
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err, err
-    assert not (tmp_path / "x.json").exists()
+    assert not (tmp_path / "x.json").exists() and not (tmp_path / "x.xyz").exists()
 
 
 def test_silent_file_gives_still_animation(tmp_path):

@@ -43,15 +43,23 @@ def named(curves: Curves, names: str = "arkit") -> Curves:
     return Curves(n, v, curves.fps, dict(curves.metadata))
 
 
+SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv"}
+
+
 def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names: str = "arkit",
           sound_file: str = "", cues: list[dict] | None = None, inputs=()) -> Path:
     """Write ``curves`` (ICT names, :data:`perfcap.speech.controls.CONTROLS` order) in ``fmt``.
 
     ``fmt``: ``json`` (curves + mouth cues), ``csv``/``tsv`` (curve table), ``rhubarb-json`` /
-    ``rhubarb-tsv`` (cues only). Default from the suffix (``.json``, ``.csv``, ``.tsv``).
+    ``rhubarb-tsv`` (cues only). Default from the suffix (:data:`SUFFIX_FORMATS`); any other suffix needs
+    ``fmt``, so a typo never silently writes one format under another's name.
     """
     out = Path(out)
-    fmt = fmt or {".csv": "csv", ".tsv": "tsv", ".txt": "rhubarb-tsv"}.get(out.suffix.lower(), "json")
+    if fmt is None:
+        fmt = SUFFIX_FORMATS.get(out.suffix.lower())
+        if fmt is None:
+            raise PerfcapError(f"{out}: unknown output suffix {out.suffix or '(none)'!r} (known: "
+                               f"{', '.join(SUFFIX_FORMATS)}; or give --format)")
     if fmt not in FORMATS:
         raise PerfcapError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
     cues = cues if cues is not None else mouth_cues(curves.values, curves.fps)
