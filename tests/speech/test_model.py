@@ -86,3 +86,26 @@ def test_silence_gives_closed_still_mouth():
     c = infer.animate(np.zeros(16000 * 2, np.float32), fps=30)
     assert c.values.shape[0] == 60
     assert lip_aperture(c.values).max() < 0.02 and np.abs(np.diff(c.values, axis=0)).max() < 1e-3
+
+
+class _Payload:
+    """An object whose unpickling would run code: it would create the file named by ``path``."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_crafted_model_file_is_refused_without_running_code(tmp_path):
+    import pytest
+
+    from perfcap.errors import PerfcapError
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "model.pt"
+    torch.save({"config": {}, "state_dict": {}, "extra": _Payload(marker)}, bad)
+    with pytest.raises(PerfcapError, match="not a perfcap speech model"):
+        infer.load_model(bad)
+    assert not marker.exists()

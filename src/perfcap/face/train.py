@@ -254,7 +254,7 @@ def load_model(path: str | os.PathLike) -> tuple[LandmarkNet, dict]:
     if not p.exists():
         raise PerfcapError(f"model not found: {p}")
     try:
-        st = torch.load(p, map_location="cpu", weights_only=False)
+        st = torch.load(p, map_location="cpu", weights_only=True)  # tensors and plain data: no code runs on load
         cfg = ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in st["model_config"].items()})
         model = LandmarkNet(cfg)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in st["model"].items()})

@@ -432,7 +432,7 @@ def finetune(lines: str | os.PathLike, out: str | os.PathLike, base_model: str |
     src = best if best.is_file() else out / "last.pt"  # no score ever beat -1 (NaN metrics): the last one
     with atomic_path(out / "model.pt") as tmp:  # a temporary name beside it, renamed when complete
         shutil.copyfile(src, tmp)
-    ck = torch.load(out / "ckpt.pt", weights_only=False)
+    ck = torch.load(out / "ckpt.pt", weights_only=True)
     summary.update(model=str(out / "model.pt"), model_from=src.name, step=int(ck["step"]),
                    train_config={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()})
     write_text_atomic(out / "lines.json", json.dumps(summary, indent=1, ensure_ascii=False) + "\n")
