@@ -64,7 +64,7 @@ def test_piper_bilabials_close_the_lips():
     syms = [p.symbol for p in phones if p.symbol != "sil"]
     assert [s for s in syms if s in realdata.BILABIALS] == ["b", "b", "b", "m", "p"]  # Bob, bought, map
     a16 = audio.resample(a, sr)
-    curves = realdata._curves(a16, phones)
+    curves = data.target_curves(phones, len(a16))
     ap = realdata.bilabial_apertures(phones, curves)
     assert len(ap) == 5 and (ap < 0.02).all()
     u = realdata.piper_utterance("Bob bought a map.", random.Random(3))

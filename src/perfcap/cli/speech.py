@@ -52,14 +52,14 @@ def cmd_train(a) -> int:
 
 def _curves_for(a):
     """Curves for ``animate``/``preview``: the model, or rules on aligned phonemes (``--transcript``)."""
-    from perfcap.speech import align, audio, infer, rules
+    from perfcap.speech import align, audio, data, infer
     from perfcap.speech.features import FPS
 
     x = audio.load(a.audio)
     phones = None
     if getattr(a, "transcript", None):
         phones = align.align(x, _text_arg(a.transcript), a.lang, a.align)
-        c100 = rules.curves_from_phones(phones, FPS, (len(x) // 160 + 1) / FPS)
+        c100 = data.target_curves(phones, len(x))
         curves = infer.postprocess(c100, FPS, a.fps, a.sharpen, a.sharpen_width, a.smooth)
         curves.metadata = {"source": f"rules+{a.align}", "phones": [p.to_dict() for p in phones]}
     else:

@@ -60,17 +60,18 @@ def _espeak_arpabet(word: str, voice: str = "en-us") -> str:
     return " ".join(out)
 
 
-def align_pocketsphinx(audio: np.ndarray, text: str) -> list[ph.Phone]:
-    """Phone-level forced alignment of English ``audio`` (16 kHz mono ``[samples]``) with ``text``."""
+ALIGN_BEAMS = dict(loglevel="FATAL", bestpath=False, beam=1e-200, pbeam=1e-200, wbeam=1e-200)
+
+
+def word_decoder(words: list[str], **options):
+    """A pocketsphinx decoder for aligning ``words`` (no language model, wide beams): every word is in its
+    dictionary, those missing from CMUdict with espeak-ng's pronunciation. ``options`` go to the Decoder."""
     try:
         from pocketsphinx import Decoder
     except ImportError as e:
         raise PerfcapError("pocketsphinx is not installed (pip install pocketsphinx)") from e
-    words = words_of(text)
-    if not words:
-        raise PerfcapError("the transcript holds no words")
-    dec = Decoder(lm=None, loglevel="FATAL", bestpath=False, beam=1e-200, pbeam=1e-200, wbeam=1e-200)
-    for w in set(words):
+    dec = Decoder(lm=None, **{**ALIGN_BEAMS, **options})
+    for w in sorted(set(words)):
         if dec.lookup_word(w) is None:
             pron = _espeak_arpabet(w)
             if not pron:
@@ -79,6 +80,15 @@ def align_pocketsphinx(audio: np.ndarray, text: str) -> list[ph.Phone]:
                 dec.add_word(w, pron, True)
             except RuntimeError:
                 raise PerfcapError(f"no pronunciation for the word {w!r} (write numbers and symbols as words)") from None
+    return dec
+
+
+def align_pocketsphinx(audio: np.ndarray, text: str) -> list[ph.Phone]:
+    """Phone-level forced alignment of English ``audio`` (16 kHz mono ``[samples]``) with ``text``."""
+    words = words_of(text)
+    if not words:
+        raise PerfcapError("the transcript holds no words")
+    dec = word_decoder(words)
     pcm = (np.clip(audio, -1, 1) * 32767).astype(np.int16).tobytes()
     try:
         dec.set_align_text(" ".join(words))

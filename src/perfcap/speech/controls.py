@@ -57,17 +57,17 @@ def to_arkit(values: np.ndarray, names: list[str] | None = None) -> tuple[list[s
     return out_names, out
 
 
-def lip_aperture(values: np.ndarray) -> np.ndarray:
-    """A proxy for the lip opening, ``[frames]``, from curves ``[frames, N_CONTROLS]``.
+def lip_aperture(values):
+    """A proxy for the lip opening, ``[...]``, from curves ``[..., N_CONTROLS]`` (numpy, or torch for a loss).
 
     ARKit semantics: ``jawOpen`` opens the lips with the jaw, ``mouthClose`` closes them against it,
     ``mouthLowerDown``/``mouthUpperUp`` pull the lips apart. 0 means the lips meet.
     """
-    v = np.asarray(values)
-    jaw, close = v[:, INDEX["jawOpen"]], v[:, INDEX["mouthClose"]]
-    lower = v[:, base_columns("mouthLowerDown")].mean(axis=1)
-    upper = v[:, base_columns("mouthUpperUp")].mean(axis=1)
-    return np.clip(jaw - close, 0, None) + 0.3 * lower + 0.3 * upper
+    v = values if hasattr(values, "detach") else np.asarray(values)
+    jaw, close = v[..., INDEX["jawOpen"]], v[..., INDEX["mouthClose"]]
+    lower = v[..., base_columns("mouthLowerDown")].mean(-1)
+    upper = v[..., base_columns("mouthUpperUp")].mean(-1)
+    return (jaw - close).clip(min=0) + 0.3 * lower + 0.3 * upper
 
 
 # Rhubarb Lip Sync mouth shapes

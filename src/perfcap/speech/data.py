@@ -26,7 +26,7 @@ import numpy as np
 from perfcap.errors import PerfcapError
 from perfcap.speech import audio as audio_mod
 from perfcap.speech import phonemes as ph
-from perfcap.speech.features import FPS, SR
+from perfcap.speech.features import FPS, HOP, SR
 from perfcap.speech.rules import curves_from_phones
 
 FORTUNES = {
@@ -130,6 +130,13 @@ def _draw_voice(vs: list[tuple[str, str, str]], rng: random.Random) -> tuple[str
     return rng.choice([v for v in pool if v[1] == "espeak"] or pool)
 
 
+def target_curves(phones: list[ph.Phone], n_samples: int) -> np.ndarray:
+    """The rules' curves ``[frames, N_CONTROLS]`` at 100 Hz on the frame grid of ``n_samples`` of 16 kHz audio
+    (``frames = n_samples // 160 + 1``, as its features): the training target of an utterance."""
+    frames = n_samples // HOP + 1
+    return curves_from_phones(phones, FPS, frames / FPS)
+
+
 @dataclass
 class Utterance:
     audio: np.ndarray  # float32 [samples] 16 kHz
@@ -154,8 +161,7 @@ def synth_utterance(language: str, engine: str, voice: str, text: str, rng: rand
     a = np.concatenate([np.zeros(npre, np.float32), a, np.zeros(int(post * SR), np.float32)])
     phones = [ph.Phone(p.start + npre / SR, p.end + npre / SR, p.symbol) for p in phones]
     dur = len(a) / SR
-    frames = len(a) // 160 + 1
-    curves = curves_from_phones(phones, FPS, frames / FPS)
+    curves = target_curves(phones, len(a))
     peak = np.abs(a).max() + 1e-9
     a = a / peak * rng.uniform(0.3, 0.95)
     meta = {"language": language, "engine": engine, "voice": voice, "text": text, "params": params,

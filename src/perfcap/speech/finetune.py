@@ -45,7 +45,7 @@ from perfcap.errors import PerfcapError
 from perfcap.speech import align as align_mod
 from perfcap.speech import audio as audio_mod
 from perfcap.speech import phonemes as ph
-from perfcap.speech.features import FPS, HOP, SR, mfcc_frames
+from perfcap.speech.features import HOP, SR, mfcc_frames
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".aiff", ".aif", ".mp3")
 
@@ -159,15 +159,7 @@ def match_parts(audio: np.ndarray, text: str) -> dict:
     words = align_mod.words_of(text)
     if not words:
         raise PerfcapError("the transcript holds no words")
-    beams = dict(loglevel="FATAL", bestpath=False, beam=1e-200, pbeam=1e-200, wbeam=1e-200)  # as align.py
-    dec = Decoder(lm=None, **beams)
-    for w in sorted(set(words)):
-        if dec.lookup_word(w) is None:
-            pron = align_mod._espeak_arpabet(w)
-            try:
-                dec.add_word(w, pron, True)
-            except RuntimeError:  # espeak-ng gave phones outside pocketsphinx's set
-                raise PerfcapError(f"no pronunciation for the word {w!r}") from None
+    dec = align_mod.word_decoder(words)
     pcm = _pcm(audio)
     dec.set_align_text(" ".join(words))
     s_align, segs_align = _decode(dec, pcm)
@@ -175,7 +167,7 @@ def match_parts(audio: np.ndarray, text: str) -> dict:
         return {"llr": None, "silenced": 1.0, "dtw_ratio": float("nan")}
     ratio, _ = dtw_ratio(audio, text, "en-us")
     phone_lm = os.path.join(os.path.dirname(pocketsphinx.__file__), "model", "en-us", "en-us-phone.lm.bin")
-    s_loop, segs_loop = _decode(Decoder(lm=None, allphone=phone_lm, lw=1.0, **beams), pcm)
+    s_loop, segs_loop = _decode(Decoder(lm=None, allphone=phone_lm, lw=1.0, **align_mod.ALIGN_BEAMS), pcm)
     if s_loop is None:
         raise PerfcapError("the phone recogniser failed on this audio")
     n = max(1, len(audio) // HOP)
@@ -215,7 +207,7 @@ def line_utterance(audio_path: Path, text_path: Path, language: str = "en") -> d
     """One checked, aligned line as a training utterance: ``{"audio": int16 [samples] 16 kHz, "curves":
     float16 [frames, 23] 100 Hz (frames = samples // 160 + 1), "meta": {...}}`` (as
     :func:`perfcap.speech.data.load_split`). Raises :class:`PerfcapError` with the reason to refuse it."""
-    from perfcap.speech import rules
+    from perfcap.speech.data import target_curves
 
     x = audio_mod.load(audio_path)
     text = read_transcript(text_path)
@@ -232,8 +224,7 @@ def line_utterance(audio_path: Path, text_path: Path, language: str = "en") -> d
         raise PerfcapError(f"the transcript does not match the audio (match score {score:.2f}, "
                            f"accepted from {limit:.2f})")
     phones = align_mod.align(x, text, language)
-    frames = len(x) // HOP + 1
-    curves = rules.curves_from_phones(phones, FPS, frames / FPS)
+    curves = target_curves(phones, len(x))
     return {"audio": np.clip(np.round(x * 32767), -32768, 32767).astype(np.int16),
             "curves": curves.astype(np.float16),
             "meta": {"language": language, "engine": "lines", "voice": "", "text": text,

@@ -14,7 +14,7 @@ the real-voice test clips.
 Cache layout: shards beside the synthetic ``shard_NNNN.npz`` of a cache folder, with their own names so they
 never collide: ``{train,val,test}/shard_fsdd_NNNN.npz``, ``{train,val,test}/shard_piper_NNNN.npz`` and
 ``test/shard_real_0000.npz`` (:func:`perfcap.speech.data.write_shard` format; existing shards are kept, so
-:func:`generate_real` resumes). ``python -m perfcap.speech.realdata --out DATA`` runs it.
+:func:`generate_real` resumes). ``perfcap speech generate-data --out DATA`` (``--real``, the default) runs it.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import json
 import os
 import random
 import re
-import time
 import zlib
 from pathlib import Path
 
@@ -38,7 +37,6 @@ from perfcap.speech import phonemes as ph
 from perfcap.speech.align import align_pocketsphinx
 from perfcap.speech.controls import lip_aperture
 from perfcap.speech.features import FPS, SR
-from perfcap.speech.rules import curves_from_phones
 
 # Whole FSDD speakers per split. Train keeps both recording conditions seen in the set (george and jackson:
 # noise floor about -40 dBFS; lucas and yweweler: clean, -64 dBFS floor); val and test are unseen voices:
@@ -51,8 +49,8 @@ SHARD_SIZE = 200
 MAX_SECONDS = 12.0
 BILABIALS = ("p", "b", "m")
 
-# onnxruntime threads for the piper voice (0: onnxruntime's default, one per core). Read when the voice is
-# first loaded, so ``OMP_NUM_THREADS=1`` keeps data generation on one core.
+# onnxruntime threads for the piper voice (0: onnxruntime's default, one per core), from OMP_NUM_THREADS when
+# the module loads, so ``OMP_NUM_THREADS=1`` keeps data generation on one core.
 ORT_THREADS = int(os.environ.get("OMP_NUM_THREADS", "0") or 0)
 
 _VOICE = None  # the piper voice, loaded once
@@ -194,12 +192,6 @@ def _pad_and_level(a: np.ndarray, phones: list[ph.Phone], pre_s: float, post_s: 
     return out.astype(np.float32), ph.merge_silences(shifted)
 
 
-def _curves(a: np.ndarray, phones: list[ph.Phone]) -> np.ndarray:
-    """Rules curves ``[frames, N_CONTROLS]`` at 100 Hz for 16 kHz ``a``, ``frames = len(a) // 160 + 1``."""
-    frames = len(a) // 160 + 1
-    return curves_from_phones(phones, FPS, frames / FPS)
-
-
 def piper_utterance(text: str, rng: random.Random) -> data.Utterance:
     """One piper utterance for the cache: random rate and noise, 16 kHz, random silences and level.
 
@@ -219,7 +211,7 @@ def piper_utterance(text: str, rng: random.Random) -> data.Utterance:
     meta = {"language": "en", "engine": "piper", "voice": "joe", "text": text, "params": params,
             "duration": round(len(a) / SR, 3), "phones": [p.to_dict() for p in phones], "real": False,
             "timing": timing}
-    return data.Utterance(a, _curves(a, phones), meta)
+    return data.Utterance(a, data.target_curves(phones, len(a)), meta)
 
 
 # --------------------------------------------------------------------------------------------- FSDD
@@ -269,28 +261,12 @@ def fsdd_utterance(row: dict, rng: random.Random) -> data.Utterance:
             "file": row["file"], "params": {"pad": [round(pre, 3), round(post, 3)]},
             "duration": round(len(a) / SR, 3), "phones": [p.to_dict() for p in phones], "real": True,
             "timing": "pocketsphinx"}
-    return data.Utterance(a.astype(np.float32), _curves(a, phones), meta)
+    return data.Utterance(a.astype(np.float32), data.target_curves(phones, len(a)), meta)
 
 
 def _row_rng(row: dict, seed: int = 0) -> random.Random:
     """A per-file random stream (stable across runs and shard boundaries)."""
     return random.Random(zlib.crc32(row["file"].encode()) + 1_000_003 * seed)
-
-
-def fsdd_utterances(speakers: list[str], progress: bool = True, seed: int = 0) -> tuple[list[data.Utterance], list[str]]:
-    """Every FSDD recording of ``speakers`` as an utterance (:func:`fsdd_utterance`).
-
-    Returns ``(utterances, failed)``: ``failed`` lists the files whose alignment failed (skipped).
-    """
-    from tqdm import tqdm
-
-    utts, failed = [], []
-    for row in tqdm(fsdd_rows(speakers), desc="fsdd", disable=not progress, unit="utt"):
-        try:
-            utts.append(fsdd_utterance(row, _row_rng(row, seed)))
-        except PerfcapError:
-            failed.append(row["file"])
-    return utts, failed
 
 
 # --------------------------------------------------------------------------------------------- real test
@@ -315,7 +291,7 @@ def real_test_utterances() -> list[data.Utterance]:
                 "file": name, "transcript_source": trans[name]["source"], "params": {},
                 "duration": round(len(a) / SR, 3), "phones": [p.to_dict() for p in phones], "real": True,
                 "timing": "pocketsphinx"}
-        out.append(data.Utterance(a, _curves(a, phones), meta))
+        out.append(data.Utterance(a, data.target_curves(phones, len(a)), meta))
     return out
 
 
@@ -421,36 +397,3 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
         st["hours"] = round(st.pop("seconds") / 3600, 3)
         stats[split] = st
     return stats
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m perfcap.speech.realdata --out DATA``: add the real-voice shards to a cache folder."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m perfcap.speech.realdata", description=main.__doc__)
-    p.add_argument("--out", required=True, help="cache folder (the one `perfcap speech generate-data` wrote)")
-    p.add_argument("--n-piper-train", type=int, default=600)
-    p.add_argument("--n-piper-val", type=int, default=40)
-    p.add_argument("--n-piper-test", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="CPU threads (torch and onnxruntime); default 1")
-    p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
-    global ORT_THREADS
-    import torch
-
-    torch.set_num_threads(args.threads)
-    ORT_THREADS = args.threads
-    t0 = time.time()
-    try:
-        stats = generate_real(args.out, args.n_piper_train, args.n_piper_val, args.n_piper_test, args.seed,
-                              progress=not args.no_progress)
-    except PerfcapError as e:
-        print(f"perfcap: error: {e}")
-        return 2
-    print(json.dumps({"out": str(args.out), **stats, "wall_s": round(time.time() - t0, 1)}))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -35,8 +35,8 @@ from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 
 from perfcap.errors import PerfcapError
 from perfcap.speech import data as data_mod
-from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, base_columns
-from perfcap.speech.evaluate import closure_counts, pearson, phones_of
+from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, lip_aperture
+from perfcap.speech.evaluate import closure_counts, kind_of, pearson, phones_of
 from perfcap.speech.features import FPS, HOP, N_FEATURES, SR, mfcc
 from perfcap.speech.model import UNet1D, UNetConfig, save
 
@@ -182,12 +182,10 @@ def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator) -> tu
     return out.astype(np.float32), curves.astype(np.float32)
 
 
-REAL_ENGINES = ("piper", "fsdd", "librispeech", "recording", "lines")
-
-
 def group_of(meta: dict) -> str:
-    """``"real"`` for real recordings and neural TTS (voices closer to a person's), else ``"synthetic"``."""
-    return "real" if meta.get("real") or meta.get("engine") in REAL_ENGINES else "synthetic"
+    """``"real"`` for real recordings and neural TTS (voices closer to a person's; the kinds of
+    :func:`perfcap.speech.evaluate.kind_of`), else ``"synthetic"``."""
+    return "real" if kind_of(meta) in ("real", "neural_tts") else "synthetic"
 
 
 def join_short(utts: list[dict], min_frames: int = 300) -> list[dict]:
@@ -255,13 +253,7 @@ def make_batch(utts: list[dict], cfg: TrainConfig, rng: np.random.Generator, aug
 _W = torch.ones(N_CONTROLS)
 _W[INDEX["jawOpen"]] = 3.0
 _W[INDEX["mouthClose"]] = 2.0
-_JAW, _CLOSE = INDEX["jawOpen"], INDEX["mouthClose"]
-_OPENERS = base_columns("mouthLowerDown") + base_columns("mouthUpperUp")
-
-
-def lip_aperture_torch(c: torch.Tensor) -> torch.Tensor:
-    """:func:`perfcap.speech.controls.lip_aperture` of curves ``[..., N_CONTROLS]`` -> ``[...]``."""
-    return torch.relu(c[..., _JAW] - c[..., _CLOSE]) + 0.3 * c[..., _OPENERS].mean(-1) * 2
+_CLOSE = INDEX["mouthClose"]
 
 
 def control_scale(utts: list[dict], n: int = 400) -> torch.Tensor:
@@ -280,9 +272,9 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, scale: torch.Tensor | None
         return ((pred - target).abs() * _W).mean() + vel.mean() * 0.5 * FPS / 10
     e = (pred - target) / scale
     per = (e.abs() + 0.5 * e * e) * _W  # jawOpen and mouthClose still count most
-    ap_t = lip_aperture_torch(target)
+    ap_t = lip_aperture(target)
     shut = (target[..., _CLOSE] > 0.02) & (ap_t < 0.03)  # the rules' closures (p, b, m)
-    ap = (lip_aperture_torch(pred) - ap_t).abs() * (1 + 9 * shut.float()) / 0.05
+    ap = (lip_aperture(pred) - ap_t).abs() * (1 + 9 * shut.float()) / 0.05
     return 0.1 * per.mean() + 0.05 * ap.mean() + (vel / scale).mean() * 0.02 * FPS / 10
 
 
