@@ -1,7 +1,7 @@
 """Solve speed and memory (issue 3, item 9).
 
 - network alone: frames/s of the shipped model on packed inputs (bf16 autocast and fp32);
-- whole pipeline: ``solve_to_bvh_file`` (outlier removal, frame, network, filter, IK, refinement, BVH
+- whole pipeline: ``perfcap.body.solve.solve`` writing the BVH (outlier removal, frame, network, filter, IK, refinement, BVH
   text) on a long take made by tiling a real capture, frames/s and peak resident memory.
 
     python benchmarks/body_solve.py [--minutes 2] [--threads 2]      # a one-hour take: --minutes 60
@@ -18,8 +18,8 @@ import torch
 
 from perfcap.body.c3d import map_to_layout, read_markers
 from perfcap.body.model import Solver
-from perfcap.body.solve import load_solver, solve_to_bvh_file
-from perfcap.config import shared_path
+from perfcap.body.solve import SolveConfig, load_solver, solve
+from perfcap.config import cpu_name, precision_name, shared_path
 
 
 def main() -> None:
@@ -41,7 +41,7 @@ def main() -> None:
                 solver.model(x)
             dt = time.perf_counter() - t0
         print(f"network alone ({'bf16' if bf16 else 'fp32'}, width {cfg.width}, {cfg.blocks} blocks, "
-              f"{args.threads} threads): {3 * len(x) / dt:,.0f} frames/s")
+              f"{args.threads} threads, {cpu_name()}): {3 * len(x) / dt:,.0f} frames/s")
 
     take = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
     pos, miss = map_to_layout(take, solver.layout)
@@ -52,13 +52,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "take.bvh"
         t0 = time.perf_counter()
-        rep = solve_to_bvh_file(solver, pos, miss, take.rate_hz, out, refine=not args.no_refine)
+        scfg = SolveConfig(refine=not args.no_refine)
+        rep = solve(solver, pos, miss, take.rate_hz, scfg, out=out, keep=False)
         dt = time.perf_counter() - t0
         size = out.stat().st_size / 1e6
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"whole pipeline{' (no refinement)' if args.no_refine else ''}: {n} frames ({n / take.rate_hz / 60:.1f} min "
           f"at {take.rate_hz:g} Hz) in {dt:.1f} s = {n / dt:,.0f} frames/s; BVH {size:.0f} MB; "
-          f"peak resident memory {rss_mb:,.0f} MB; {rep.used * 100:.1f} % samples used")
+          f"peak resident memory {rss_mb:,.0f} MB; {rep.used * 100:.1f} % samples used; "
+          f"network {precision_name(scfg.bf16())}, {args.threads} threads, {cpu_name()}")
 
 
 if __name__ == "__main__":

@@ -21,5 +21,5 @@ for f in scripts/setup.d/*.sh; do [ -f "$f" ] && bash "$f"; done
 PIP=".venv/bin/pip"
 # torch first, pinned: the CPU build that lies on this disk (an open range would pull a CUDA build).
 .venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
-$PIP install -q -e ".[dev]"
+$PIP install -q -e ".[dev,ray]"
 echo "perfcap is set up: activate with 'source .venv/bin/activate' or run .venv/bin/perfcap"

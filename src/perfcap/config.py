@@ -28,3 +28,33 @@ def shared_path(*parts: str, must_exist: bool = True) -> Path:
             f"shared data not found: {p} (set PERFCAP_SHARED to the folder holding data/, default ../shared)"
         )
     return p
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for every printed speed figure."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Whether bfloat16 matrix products run fast on this CPU: AMX tiles (``amx_bf16``). Without them
+    bf16 is emulated: on a Xeon with AVX-512 alone, bf16 matmul measured 0.03 TFLOP/s against 0.15 for
+    fp32. ``PERFCAP_PRECISION=bf16|fp32`` overrides."""
+    env = os.environ.get("PERFCAP_PRECISION", "").lower()
+    if env in ("bf16", "fp32"):
+        return env == "bf16"
+    try:
+        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def precision_name(bf16: bool) -> str:
+    return "bf16" if bf16 else "fp32"

@@ -16,10 +16,10 @@ from perfcap.errors import PerfcapError
 
 torch.set_num_threads(1)
 
-TOP_KEYS = {"solver", "noise", "seed", "model", "layout", "proportions", "num_takes", "frames", "position_mm",
+TOP_KEYS = {"solver", "noise", "seed", "model", "configuration", "solve_config", "actors", "layout", "proportions", "num_takes", "frames", "position_mm",
             "orientation_deg", "marker_mm", "jitter", "per_joint", "missing_fraction", "solve_s",
             "solve_frames_per_s", "takes"}
-TAKE_KEYS = {"name", "path", "frames", "rate_hz", "missing_fraction", "solve_s", "position_mm", "orientation_deg",
+TAKE_KEYS = {"name", "path", "frames", "rate_hz", "actor", "missing_fraction", "solve_s", "position_mm", "orientation_deg",
              "marker_mm", "jitter"}
 JITTER_KEYS = {"solved_mm_per_frame2", "truth_mm_per_frame2", "ratio"}
 
@@ -85,7 +85,7 @@ def test_cli_writes_json_and_plot(bandai_takes, tmp_path, capsys):
     take = next(p for p in bandai_takes if "walk" in p)
     out_j, out_p = tmp_path / "report.json", tmp_path / "errors.png"
     rc = main(["body", "evaluate", "--solver", "baseline", "--noise", "jitter", "--takes", take,
-               "--max-frames", "10", "--json", str(out_j), "--plot", str(out_p)])
+               "--max-frames", "10", "--report", str(out_j), "--plot", str(out_p)])
     assert rc == 0
     rep = json.loads(out_j.read_text())
     _check_report(rep, 1)
@@ -95,7 +95,7 @@ def test_cli_writes_json_and_plot(bandai_takes, tmp_path, capsys):
 
 
 def test_cli_bad_input(tmp_path, capsys):
-    assert main(["body", "evaluate", "--solver", "baseline", "--json", str(tmp_path / "r.json")]) == 2
+    assert main(["body", "evaluate", "--solver", "baseline", "--report", str(tmp_path / "r.json")]) == 2
     assert "--takes" in capsys.readouterr().err
     assert main(["body", "evaluate", "--solver", "baseline", "--takes", str(tmp_path / "nope.bvh")]) == 2
     with pytest.raises(PerfcapError, match="unknown noise"):
@@ -114,20 +114,53 @@ def tiny_model(small_db_path, tmp_path_factory):
     return export_model(out / "run" / "checkpoint.pt", out / "model.pt")
 
 
-def test_neural_solver_through_the_pipeline(tiny_model, bandai_takes):
-    rep = E.evaluate_takes(bandai_takes[:1], solver="neural", noise="paper", model_path=tiny_model, max_frames=30)
-    _check_report(rep, 1)
-    assert np.isfinite(rep["position_mm"]["mean"]) and rep["model"] == str(tiny_model)
+def test_neural_solver_finds_the_configuration_unless_told(tiny_model, bandai_takes):
+    found = E.evaluate_takes(bandai_takes[:1], solver="neural", noise="paper", model_path=tiny_model, max_frames=30)
+    known = E.evaluate_takes(bandai_takes[:1], solver="neural", noise="paper", model_path=tiny_model, max_frames=30,
+                             known_config=True)
+    for rep in (found, known):
+        _check_report(rep, 1)
+        assert np.isfinite(rep["position_mm"]["mean"]) and rep["model"] == str(tiny_model)
+        assert rep["solve_config"]["calibrate"] is True and rep["solve_config"]["max_gap_s"] == 0.1
+    assert found["configuration"] == "found" and known["configuration"] == "known"
+    # The same markers either way; only what the solver was told differs.
+    assert found["position_mm"]["mean"] != known["position_mm"]["mean"]
 
 
-def test_validation_takes_are_the_models_held_out_ones(tiny_model, small_db):
+def test_actor_takes_calibrate_on_one_and_solve_the_others(tiny_model, bandai_takes):
+    rep = E.evaluate_takes(bandai_takes[:3], solver="neural", noise="paper", model_path=tiny_model, max_frames=30,
+                           actor_takes=3)
+    assert rep["configuration"] == "actor" and rep["proportions"] is True
+    (actor,) = rep["actors"].values()
+    assert len(actor["takes"]) == 2 and actor["calibration_take"] not in actor["takes"]
+    _check_report(rep, 2)
+    assert {t["name"] for t in rep["takes"]} == set(actor["takes"]) and {t["actor"] for t in rep["takes"]} == {0}
+    with pytest.raises(PerfcapError, match="at least 2 takes"):
+        E.evaluate_takes(bandai_takes[:1], model_path=tiny_model, max_frames=10, actor_takes=2)
+
+
+def test_held_out_takes_are_the_models(tiny_model, small_db):
     from perfcap.body.data import split_takes
 
-    names = E.validation_take_names(tiny_model)
+    names = E.held_out_take_names(tiny_model, split="val")
     _, val = split_takes(small_db, 0.25, seed=0)
     assert names == [small_db.take_names[i] for i in np.unique(small_db.take[val])]
     paths = E.find_takes(names)
     assert [Path(p).name.split(".")[0] for p in paths] == names
+    with pytest.raises(PerfcapError, match="without a test split"):
+        E.held_out_take_names(tiny_model, split="test")
     with pytest.raises(PerfcapError, match="not found"):
         E.find_takes(["no-such-take"])
     assert E.pick_evenly(list(range(10)), 3) == [0, 4, 9] and E.pick_evenly([1, 2], None) == [1, 2]
+
+
+def test_group_split_keeps_near_duplicates_on_one_side(small_db):
+    from perfcap.body.data import split_groups, take_group
+
+    sides = split_groups(small_db, 0.25, 0.25, seed=0)
+    assert sum(len(v) for v in sides.values()) == small_db.num_frames
+    groups = {k: {take_group(small_db.take_names[i]) for i in np.unique(small_db.take[v])} for k, v in sides.items()}
+    assert groups["val"] and groups["test"] and groups["train"]
+    assert not (groups["train"] & groups["test"]) and not (groups["train"] & groups["val"])
+    assert not (groups["val"] & groups["test"])
+    assert take_group("dataset-2_walk_feminine_007") == "dataset-2_walk_feminine"

@@ -13,6 +13,7 @@ from perfcap.anim.bvh import read_bvh
 from perfcap.anim.skeleton import fk
 from perfcap.body import layout_check as lc
 from perfcap.body.layout import DEFAULT_LAYOUT, layout_from_dict, read_layout
+from perfcap.cli.main import main
 from perfcap.config import shared_path
 from perfcap.errors import PerfcapError
 
@@ -59,7 +60,8 @@ def test_default_layout_is_anatomical(default_layout):
 
 
 def test_default_layout_passes_pair_check_on_cmu(capsys):
-    rc = lc.main(["--real", str(shared_path("data", "mocap", "real", "85_02.c3d")), "--frame-step", "2"])
+    rc = main(["body", "layout-check", "--real", str(shared_path("data", "mocap", "real", "85_02.c3d")),
+               "--frame-step", "2"])
     out = capsys.readouterr().out
     assert "85_02.c3d: 64/64 pairs within 10%" in out, out
     assert rc == 0
@@ -80,4 +82,4 @@ def test_layout_with_unknown_joint_is_refused(tmp_path):
         read_layout(bad)
     with pytest.raises(PerfcapError, match="unknown joint"):
         layout_from_dict(doc, "x")
-    assert lc.main(["--layout", str(bad), "--real", "x.c3d"]) == 2  # clear message, non-zero exit
+    assert main(["body", "layout-check", "--layout", str(bad), "--real", "x.c3d"]) == 2  # one clear message

@@ -65,7 +65,10 @@ def test_ddp_two_processes_gloo(small_db_path, tmp_path):
 def test_bad_config_is_a_clear_error(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("stepz = 3\n")
-    with pytest.raises(PerfcapError, match="unknown keys stepz"):
+    with pytest.raises(PerfcapError, match="unknown settings stepz"):
         TrainConfig.load(p)
-    with pytest.raises(PerfcapError, match="no such config"):
+    p.write_text("steps = \"many\"\n")
+    with pytest.raises(PerfcapError, match="steps must be int"):
+        TrainConfig.load(p)
+    with pytest.raises(PerfcapError, match="missing.toml: no such file"):
         TrainConfig.load(tmp_path / "missing.toml")

@@ -55,3 +55,48 @@ def write_bytes_atomic(out: str | os.PathLike, data: bytes, inputs: Iterable[str
     with atomic_path(out, inputs) as tmp:
         tmp.write_bytes(data)
     return Path(out)
+
+
+def read_document(path: str | os.PathLike, what: str, kind: str | None = None) -> dict:
+    """A JSON or TOML file as a dict (``kind`` ``"json"`` or ``"toml"``; default: JSON for ``.json``,
+    else TOML); a missing file, bad text or a document that is not a table is one clear error naming
+    ``what`` the file should have been."""
+    import json
+    import tomllib
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+        kind = kind or ("json" if p.suffix.lower() == ".json" else "toml")
+        doc = json.loads(text) if kind == "json" else tomllib.loads(text)
+    except FileNotFoundError:
+        raise PerfcapError(f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise PerfcapError(f"{p}: is a folder, not {what}") from None
+    except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError and TOMLDecodeError are ValueErrors
+        raise PerfcapError(f"{p}: not {what} ({e})") from None
+    if not isinstance(doc, dict):
+        raise PerfcapError(f"{p}: not {what} (not a table of keys)")
+    return doc
+
+
+def settings_from(cls, doc: dict, source: str):
+    """A settings dataclass ``cls`` from a document: unknown keys and values of the wrong type are
+    refused (an int stands for a float; a bool is no number)."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(doc) - known)
+    if unknown:
+        raise PerfcapError(f"{source}: unknown settings {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+    default = cls()
+    out = {}
+    for k, v in doc.items():
+        want = type(getattr(default, k))
+        ok = isinstance(v, want) and not (want in (int, float) and isinstance(v, bool))
+        if want is float and isinstance(v, int) and not isinstance(v, bool):
+            ok, v = True, float(v)
+        if not ok:
+            raise PerfcapError(f"{source}: {k} must be {want.__name__}, got {v!r}")
+        out[k] = v
+    return cls(**out)

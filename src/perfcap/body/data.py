@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,8 +109,34 @@ def load_database(path: str | os.PathLike) -> Database:
         raise PerfcapError(f"{p}: not a perfcap database cache ({e})") from None
 
 
+def take_group(name: str) -> str:
+    """The group of near-duplicate takes a take belongs to: its name without the trailing take number
+    (``dataset-2_walk_feminine_007`` -> ``dataset-2_walk_feminine``: the same actor, motion and style)."""
+    return re.sub(r"_\d+$", "", name)
+
+
+def split_groups(db: Database, val_fraction: float = 0.05, test_fraction: float = 0.05, seed: int = 0
+                 ) -> dict[str, np.ndarray]:
+    """Whole groups of near-duplicate takes (:func:`take_group`) held out, so no test take has a
+    sibling in training: ``{"train", "val", "test"}`` frame indices. Groups are drawn in a seeded order
+    until each held-out side has at least its fraction of the takes (validation first)."""
+    rng = np.random.default_rng(seed)
+    groups = sorted({take_group(n) for n in db.take_names})
+    gid = np.array([groups.index(take_group(n)) for n in db.take_names])
+    side = np.zeros(len(db.take_names), dtype=np.int64)  # 0 train, 1 val, 2 test
+    order = iter(rng.permutation(len(groups)))
+    n = len(db.take_names)
+    for s, frac in ((1, val_fraction), (2, test_fraction)):
+        while frac > 0 and (side == s).sum() < max(1, int(round(n * frac))):
+            side[gid == next(order)] = s
+    per_frame = side[db.take]
+    return {k: np.nonzero(per_frame == s)[0] for s, k in enumerate(("train", "val", "test"))}
+
+
 def split_takes(db: Database, val_fraction: float = 0.05, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Whole takes held out for validation: returns (train frame indices, validation frame indices)."""
+    """Whole takes held out for validation at random: returns (train frame indices, validation frame
+    indices). The split of models trained before :func:`split_groups`: near-duplicates of a held-out take
+    stay in training, so its figures are not a test."""
     rng = np.random.default_rng(seed)
     n = len(db.take_names)
     val = np.zeros(n, dtype=bool)

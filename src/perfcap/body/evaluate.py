@@ -1,14 +1,17 @@
 """Evaluation on held-out takes: synthesize markers, corrupt them, solve them, compare with the take.
 
-``perfcap body evaluate --takes PATHS | --validation [--noise paper] [--solver neural|baseline]
---json report.json --plot errors.png``
+``perfcap body evaluate --takes PATHS | --split val|test [--noise paper] [--solver neural|baseline]
+[--known-config] [--actor-takes N] --report report.json --plot errors.png``
 
 For each BVH take: read it, FK (ground truth), sample one marker configuration for the take
 (:func:`perfcap.body.synth.sample_marker_config`; optionally actor proportions too), synthesize the clean
 markers by LBS, corrupt them (``noise``), mark the occluded ones as missing, solve through the whole
-pipeline (:func:`perfcap.body.solve.solve_markers` or :func:`perfcap.body.baseline.solve_baseline`, given
-the sampled configuration) and compare with the take. Each take's corruption is seeded from ``seed`` and
-the take's name, so two solvers evaluated with the same seed see exactly the same markers.
+pipeline and compare with the take. The neural solver runs :func:`perfcap.body.solve.solve`, the path
+``perfcap body solve`` runs, and finds the configuration on the take as a user's solve must
+(``known_config`` hands it the sampled one: an oracle figure); the baseline
+(:func:`perfcap.body.baseline.solve_baseline`) is given the sampled configuration. Each take's
+corruption is seeded from ``seed`` and the take's name, so two solvers evaluated with the same seed see
+exactly the same markers.
 
 Noise models (``--noise``):
 
@@ -20,11 +23,13 @@ Noise models (``--noise``):
 - ``swaps``: label swaps between nearby markers (within 30 cm), 5 % of frames;
 - ``all``: jitter, swaps, paper noise and real gaps together.
 
-JSON report (``--json``; ``evaluate_takes`` returns the same dict). Distances in mm, angles in degrees;
+JSON report (``--report``; ``evaluate_takes`` returns the same dict). Distances in mm, angles in degrees;
 every ``stats`` object is ``{"mean", "median", "p90", "p99", "p99_99", "max"}``:
 
 - ``solver``, ``noise``, ``seed``, ``model`` (path or null), ``layout`` (marker names' count and source),
-  ``proportions`` (bool: actor proportions sampled), ``num_takes``, ``frames`` (total);
+  ``configuration`` (``"found"``, ``"known"`` or ``"actor"``), ``solve_config`` (the neural solve's
+  settings), ``refine``, ``actors`` (with ``actor_takes``), ``proportions`` (bool: actor proportions
+  sampled), ``num_takes``, ``frames`` (total);
 - ``position_mm``: stats of the joint position error ``|p_solved - p_true|`` over all frames and evaluated
   joints (the root joint and its descendants; a static top root such as Bandai's ``joint_Root`` is left out);
 - ``orientation_deg``: stats of the geodesic angle between solved and true global joint rotations;
@@ -35,23 +40,17 @@ every ``stats`` object is ``{"mean", "median", "p90", "p99", "p99_99", "max"}``:
 - ``per_joint``: ``{joint name: {"position_mm": stats, "orientation_deg": stats}}``;
 - ``missing_fraction``: fraction of marker samples given to the solver as missing;
 - ``solve_s``, ``solve_frames_per_s``: wall time of the solver calls only;
-- ``takes``: per take ``{"name", "path", "frames", "rate_hz", "missing_fraction", "solve_s",
+- ``takes``: per take ``{"name", "path", "frames", "rate_hz", "actor", "missing_fraction", "solve_s",
   "position_mm", "orientation_deg", "marker_mm", "jitter"}``.
 
 The plot (``--plot``) is the "distribution of errors" pair: histograms of the joint position error (mm)
 and the joint orientation error (deg) over all frames and joints, log counts, mean / p90 / p99 marked.
 
-Held-out takes (``--validation``): the takes a model was validated on, by name. The model checkpoint's
-training config (key ``cfg``: ``database``, ``val_fraction``, ``seed``) and
-:func:`perfcap.body.data.split_takes` on that database cache give the names; the BVH files are found by
-name under the Bandai data in ``../shared``. Without a model file (baseline only) the training defaults
-are used (``cache/bandai.npz``, 5 %, seed 0).
+Held-out takes (``--split``): :func:`held_out_take_names` (``docs/body-evaluate.md``).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 import zlib
 from dataclasses import dataclass
@@ -61,7 +60,7 @@ import numpy as np
 import torch
 
 from perfcap.anim.bvh import read_bvh
-from perfcap.anim.io import atomic_path, write_text_atomic
+from perfcap.anim.io import atomic_path
 from perfcap.anim.rotations import mat_angle
 from perfcap.anim.skeleton import Skeleton, fk
 from perfcap.body import corrupt as C
@@ -125,8 +124,11 @@ def corrupt_markers(clean: np.ndarray, noise: str, seed: int, gaps: C.GapStatist
 
 
 def make_case(path: str | Path, layout: Layout, noise: str, seed: int = 0, max_frames: int | None = None,
-              proportions: bool = False, gaps: C.GapStatistics | None = None) -> Case:
-    """Read a BVH take and make its ground truth, sampled configuration, clean and corrupted markers."""
+              proportions: bool = False, gaps: C.GapStatistics | None = None, config: np.ndarray | None = None,
+              scale: np.ndarray | None = None) -> Case:
+    """Read a BVH take and make its ground truth, sampled configuration, clean and corrupted markers.
+    ``config [M, K, 3]`` and ``scale [J]`` (bone scales): this actor's, instead of sampling them (the
+    takes of one actor share both)."""
     path = str(path)
     name = Path(path).name.split(".")[0]
     bvh = read_bvh(path)
@@ -139,12 +141,14 @@ def make_case(path: str | Path, layout: Layout, noise: str, seed: int = 0, max_f
         l_rot, l_pos = l_rot[:max_frames], l_pos[:max_frames]
     s = take_seed(seed, name)
     gen = torch.Generator().manual_seed(s)
-    if proportions:
+    if proportions and scale is None:
         scale = sample_proportions(skel, 1, gen)[0].numpy().astype(np.float64)  # [J]
+    if scale is not None:
         l_pos = l_pos * scale[:, None]
         skel = Skeleton(list(skel.names), skel.parents.copy(), skel.offsets * scale[:, None], dict(skel.end_sites))
     g_rot, g_pos = fk(l_rot, l_pos, skel.parents)
-    config = sample_marker_config(lay, 1, gen)[0].numpy().astype(np.float64)
+    sampled = sample_marker_config(lay, 1, gen)[0].numpy().astype(np.float64)
+    config = sampled if config is None else np.asarray(config, dtype=np.float64)
     clean = lbs(g_rot, g_pos, lay.joints, lay.weights, config)
     positions, missing = corrupt_markers(clean, noise, s + 1, gaps)
     return Case(name, path, skel, float(bvh.fps), g_rot, g_pos, config, clean, positions, missing)
@@ -193,13 +197,21 @@ def _jitter(solved: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 
 def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper", model_path=None, seed: int = 0,
                    max_frames: int | None = None, layout_path=None, proportions: bool = False,
-                   progress: bool = False, log=None, keep_errors: bool = False, refine: bool = True) -> dict:
+                   progress: bool = False, log=None, keep_errors: bool = False, known_config: bool = False,
+                   solve_config=None, actor_takes: int = 0) -> dict:
     """Evaluate ``solver`` on BVH takes ``paths`` under ``noise``; returns the report dict (module docstring).
+
+    The neural solver runs :func:`perfcap.body.solve.solve`, the path ``perfcap body solve`` runs, and
+    finds the marker configuration on each take as a user's solve must; ``known_config``: it is handed
+    the sampled configuration instead (an oracle figure, labelled so in the report). ``solve_config``: a
+    :class:`perfcap.body.solve.SolveConfig` (default the defaults). ``actor_takes`` ``N > 1``: the takes are
+    dealt (seeded) to actors of ``N`` takes sharing one sampled configuration and proportions; each
+    actor is calibrated on its longest take (:func:`perfcap.body.actor.calibrate_actor`) and its other
+    takes are solved with that actor, the calibration takes left out of the figures.
 
     ``model_path``: the neural model (default the shipped one); ``layout_path``: the baseline's layout
     (default: the model's layout where a model is loaded, else the default layout); ``max_frames``: solve
-    only the first frames of each take; ``proportions``: also sample actor proportions per take;
-    ``refine=False``: the neural solver without its marker-fit refinement (network and filter only).
+    only the first frames of each take; ``proportions``: also sample actor proportions per take.
     ``keep_errors``: add the raw error arrays under ``"_errors"`` (for the plot; not JSON).
     """
     if solver not in SOLVERS:
@@ -210,24 +222,42 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
         raise PerfcapError("no takes to evaluate")
     loaded = None
     if solver == "neural":
-        from perfcap.body.solve import load_solver, solve_markers
+        from perfcap.body.solve import SolveConfig, load_solver, solve
 
         loaded = load_solver(model_path)
         layout = loaded.layout
+        solve_config = solve_config or SolveConfig()
         if layout_path:
             raise PerfcapError("--layout is for the baseline; the neural solver uses its model's layout")
     else:
         layout = read_layout(layout_path) if layout_path else read_layout()
+        if actor_takes > 1:
+            raise PerfcapError("actor calibration is the neural solver's (--solver neural)")
     gaps = C.load_gap_statistics() if noise in ("gaps", "all") else None
+
+    # (path, config, scale, actor group) per take; actors share a configuration and proportions.
+    plan: list[tuple[str, np.ndarray | None, np.ndarray | None, int]] = [(p, None, None, -1) for p in paths]
+    calibration: dict[int, str] = {}
+    if actor_takes > 1:
+        plan, calibration = _deal_actors(paths, layout, actor_takes, seed)
 
     takes, errs = [], []
     solve_s, frames = 0.0, 0
-    for i, p in enumerate(paths):
-        case = make_case(p, layout, noise, seed, max_frames, proportions, gaps)
+    actors: dict[int, object] = {}
+    for g, cal_path in calibration.items():
+        p, cfg_z, scale, _ = next(x for x in plan if x[3] == g and x[0] == cal_path)
+        case = make_case(p, layout, noise, seed, max_frames, True, gaps, config=cfg_z, scale=scale)
+        from perfcap.body.actor import calibrate_actor
+
+        actors[g] = calibrate_actor(loaded, case.positions, case.missing, case.rate_hz, solve_config, source=case.name)
+    for i, (p, cfg_z, scale, g) in enumerate(plan):
+        if g >= 0 and calibration.get(g) == p:
+            continue  # the actor's calibration take: not a test of itself
+        case = make_case(p, layout, noise, seed, max_frames, proportions or g >= 0, gaps, config=cfg_z, scale=scale)
         t0 = time.perf_counter()
         if loaded is not None:
-            sol = solve_markers(loaded, case.positions, case.missing, case.rate_hz, config=case.config,
-                                refine=refine)
+            sol = solve(loaded, case.positions, case.missing, case.rate_hz, solve_config,
+                        config=case.config if known_config else None, actor=actors.get(g)).solution
         else:
             sol = solve_baseline(case.skeleton, layout, case.positions, case.missing, case.rate_hz,
                                  config=case.config, progress=progress)
@@ -238,23 +268,35 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
         frames += n
         errs.append(e)
         takes.append({"name": case.name, "path": case.path, "frames": n, "rate_hz": case.rate_hz,
+                      "actor": g if g >= 0 else None,
                       "missing_fraction": float(case.missing.mean()), "solve_s": dt,
                       "position_mm": error_stats(e["position_mm"]), "orientation_deg": error_stats(e["orientation_deg"]),
                       "marker_mm": error_stats(e["marker_mm"]), "jitter": _jitter(e["jitter_solved"], e["jitter_truth"])})
         if log:
             t = takes[-1]
-            log(f"[{i + 1}/{len(paths)}] {case.name}: {n} frames, {n / max(dt, 1e-9):.0f} frames/s, "
+            log(f"[{len(takes)}/{len(plan) - len(calibration)}] {case.name}: {n} frames, {n / max(dt, 1e-9):.0f} frames/s, "
                 f"position {t['position_mm']['mean']:.1f} mm, orientation {t['orientation_deg']['mean']:.2f} deg")
     names = errs[0]["joint_names"]
     pos = np.concatenate([e["position_mm"] for e in errs])
     rot = np.concatenate([e["orientation_deg"] for e in errs])
+    if solver == "baseline":
+        configuration = "known"
+    elif actor_takes > 1:
+        configuration = "actor"
+    else:
+        configuration = "known" if known_config else "found"
     report = {
         "solver": solver, "noise": noise, "seed": seed,
         "model": str(model_path or "models/body/solver.pt") if solver == "neural" else None,
-        "refine": refine if solver == "neural" else None,
+        "configuration": configuration,
+        "refine": solve_config.refine if solver == "neural" else None,
+        "solve_config": solve_config.to_dict() if solver == "neural" else None,
         "layout": {"markers": layout.num_markers, "source": str(layout_path) if layout_path else
                    ("model" if solver == "neural" else "default")},
-        "proportions": proportions, "num_takes": len(takes), "frames": frames,
+        "proportions": proportions or actor_takes > 1, "num_takes": len(takes), "frames": frames,
+        "actors": ({str(g): {"calibration_take": Path(c).name.split(".")[0],
+                             "takes": [Path(x[0]).name.split(".")[0] for x in plan if x[3] == g and x[0] != c]}
+                    for g, c in calibration.items()} if calibration else None),
         "position_mm": error_stats(pos), "orientation_deg": error_stats(rot),
         "marker_mm": error_stats(np.concatenate([e["marker_mm"].ravel() for e in errs])),
         "jitter": _jitter(np.concatenate([e["jitter_solved"].ravel() for e in errs]),
@@ -269,6 +311,28 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
     if keep_errors:
         report["_errors"] = {"position_mm": pos, "orientation_deg": rot}
     return report
+
+
+def _deal_actors(paths: list[str], layout: Layout, per_actor: int, seed: int):
+    """Deal takes to actors of ``per_actor`` takes (seeded): each actor one sampled configuration and
+    proportions, calibrated on its longest take. Returns the plan ``[(path, config, scale, actor)]`` and
+    ``{actor: calibration path}``; a last actor of one take joins the one before."""
+    rng = np.random.default_rng(seed + 17)
+    order = [paths[i] for i in rng.permutation(len(paths))]
+    groups = [order[i:i + per_actor] for i in range(0, len(order), per_actor)]
+    if len(groups) > 1 and len(groups[-1]) < 2:
+        groups[-2] += groups.pop()
+    if len(groups[0]) < 2:
+        raise PerfcapError("actor calibration needs at least 2 takes (one to calibrate, one to solve)")
+    plan, calibration = [], {}
+    for g, members in enumerate(groups):
+        gen = torch.Generator().manual_seed(take_seed(seed, f"actor-{g}"))
+        skel = read_bvh(members[0]).skeleton
+        scale = sample_proportions(skel, 1, gen)[0].numpy().astype(np.float64)
+        cfg_z = sample_marker_config(layout.for_skeleton(skel.names), 1, gen)[0].numpy().astype(np.float64)
+        calibration[g] = max(members, key=lambda p: read_bvh(p).num_frames)
+        plan += [(p, cfg_z, scale, g) for p in members]
+    return plan, calibration
 
 
 def plot_errors(position_mm: np.ndarray, orientation_deg: np.ndarray, out: str | Path, title: str = "") -> Path:
@@ -306,10 +370,15 @@ def _resolve(path: str | Path) -> Path:
     return p if p.is_absolute() or p.exists() else REPO_ROOT / p
 
 
-def validation_take_names(model_path=None, database=None) -> list[str]:
-    """Names of the takes held out for validation by a model's training run (module docstring)."""
-    from perfcap.body.data import load_database, split_takes
+def held_out_take_names(model_path=None, database=None, split: str = "test") -> list[str]:
+    """Names of the takes a model's training run held out: ``split`` ``"val"`` (chosen on) or ``"test"``
+    (reported on; models trained with ``test_fraction > 0`` only). The run's config (checkpoint key
+    ``cfg``) and its split function (:func:`perfcap.body.data.split_groups`, or
+    :func:`perfcap.body.data.split_takes` for older models) on that database cache give the names."""
+    from perfcap.body.data import load_database, split_groups, split_takes
 
+    if split not in ("val", "test"):
+        raise PerfcapError(f"unknown split {split!r}; choose val or test")
     cfg: dict = {}
     mp = _resolve(model_path) if model_path else REPO_ROOT / "models" / "body" / "solver.pt"
     if mp.exists():
@@ -320,8 +389,16 @@ def validation_take_names(model_path=None, database=None) -> list[str]:
     elif model_path:
         raise PerfcapError(f"{mp}: no such model file")
     db = load_database(_resolve(database or cfg.get("database", "cache/bandai.npz")))
-    _, val = split_takes(db, float(cfg.get("val_fraction", 0.05)), seed=int(cfg.get("seed", 0)))
-    return [db.take_names[i] for i in np.unique(db.take[val])]
+    val_fraction, seed = float(cfg.get("val_fraction", 0.05)), int(cfg.get("seed", 0))
+    test_fraction = float(cfg.get("test_fraction", 0.0))
+    if test_fraction > 0:
+        frames = split_groups(db, val_fraction, test_fraction, seed)[split]
+    elif split == "test":
+        raise PerfcapError(f"{mp}: this model was trained without a test split (test_fraction 0); "
+                           "evaluate --split val, or --takes")
+    else:
+        frames = split_takes(db, val_fraction, seed=seed)[1]
+    return [db.take_names[i] for i in np.unique(db.take[frames])]
 
 
 def find_takes(names: list[str], root: str | Path | None = None) -> list[str]:
@@ -331,7 +408,7 @@ def find_takes(names: list[str], root: str | Path | None = None) -> list[str]:
              if p.name.endswith((".bvh", ".bvh.gz"))}
     lost = [n for n in names if n not in index]
     if lost:
-        raise PerfcapError(f"{len(lost)} validation takes not found under {root}: {', '.join(lost[:5])}"
+        raise PerfcapError(f"{len(lost)} held-out takes not found under {root}: {', '.join(lost[:5])}"
                            + (" ..." if len(lost) > 5 else ""))
     return [index[n] for n in names]
 
@@ -343,59 +420,15 @@ def pick_evenly(items: list, n: int | None) -> list:
     return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
 
 
-# ---------------------------------------------------------------- CLI
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--takes", nargs="+", metavar="PATH", help="BVH takes: files, folders or globs")
-    p.add_argument("--validation", action="store_true", help="evaluate the model's held-out validation takes")
-    p.add_argument("--max-takes", type=int, help="at most this many takes, spread evenly over the list")
-    p.add_argument("--database", help="database cache for --validation (default: the model's training database)")
-    p.add_argument("--noise", choices=NOISES, default="paper")
-    p.add_argument("--solver", choices=SOLVERS, default="neural")
-    p.add_argument("--model", help="neural solver model (default: the shipped model)")
-    p.add_argument("--layout", help="marker layout for the baseline (default: the default layout)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-frames", type=int, help="solve only the first N frames of each take")
-    p.add_argument("--proportions", action="store_true", help="also sample actor proportions per take")
-    p.add_argument("--no-refine", action="store_true", help="neural solver without the marker-fit refinement")
-    p.add_argument("--json", help="write the report here")
-    p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
-
-
-def run(args: argparse.Namespace) -> int:
-    import sys
-
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
-    if bool(args.takes) == bool(args.validation):
-        raise PerfcapError("give --takes PATHS or --validation (one of them)")
-    if args.takes:
-        from perfcap.cli.body import _bvh_paths
-
-        paths = _bvh_paths(args.takes)
-    else:
-        paths = find_takes(validation_take_names(args.model, args.database))
-    paths = pick_evenly(paths, args.max_takes)
-    if args.max_frames is not None and args.max_frames < 3:
-        raise PerfcapError("--max-frames must be at least 3")
-    rep = evaluate_takes(paths, solver=args.solver, noise=args.noise, model_path=args.model, seed=args.seed,
-                         max_frames=args.max_frames, layout_path=args.layout, proportions=args.proportions,
-                         refine=not args.no_refine, log=lambda s: print(s, file=sys.stderr), keep_errors=True)
-    errors = rep.pop("_errors")
-    if args.json:
-        write_text_atomic(args.json, json.dumps(rep, indent=1) + "\n")
-    if args.plot:
-        plot_errors(errors["position_mm"], errors["orientation_deg"], args.plot,
-                    f"{args.solver} solver{' (no refinement)' if args.no_refine else ''}, noise '{args.noise}', "
-                    f"{rep['num_takes']} takes, {rep['frames']} frames")
-    p, r, m = rep["position_mm"], rep["orientation_deg"], rep["marker_mm"]
-    print(f"{args.solver} / noise {args.noise}: {rep['num_takes']} takes, {rep['frames']} frames, "
-          f"{rep['solve_frames_per_s']:.0f} frames/s")
-    print("                 mean  median     p90     p99  p99.99     max")
-    for label, s in (("position mm", p), ("orientation deg", r), ("marker mm", m)):
-        print(f"{label:<15}" + "".join(f"{s[k]:8.2f}" for k in STAT_KEYS))
+def format_report(rep: dict) -> str:
+    """The evaluation's table as printed: position, orientation and marker error stats and the jitter."""
+    conf = {"found": "configuration found by the solve (what users get)", "known": "configuration given (oracle)",
+            "actor": "configuration from the actor's calibration take"}[rep["configuration"]]
+    lines = [f"{rep['solver']} / noise {rep['noise']} / {conf}: {rep['num_takes']} takes, {rep['frames']} frames, "
+             f"{rep['solve_frames_per_s']:.0f} frames/s",
+             "                 mean  median     p90     p99  p99.99     max"]
+    for label, key in (("position mm", "position_mm"), ("orientation deg", "orientation_deg"), ("marker mm", "marker_mm")):
+        lines.append(f"{label:<15}" + "".join(f"{rep[key][k]:8.2f}" for k in STAT_KEYS))
     j = rep["jitter"]
-    print(f"jitter mm/frame^2: solved {j['solved_mm_per_frame2']:.3f}, truth {j['truth_mm_per_frame2']:.3f}")
-    for out in (args.json, args.plot):
-        if out:
-            print(f"wrote {out}")
-    return 0
+    lines.append(f"jitter mm/frame^2: solved {j['solved_mm_per_frame2']:.3f}, truth {j['truth_mm_per_frame2']:.3f}")
+    return "\n".join(lines)

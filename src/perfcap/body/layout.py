@@ -69,6 +69,34 @@ class Layout:
         return Layout(self.names, list(joint_names), remap[self.joints], self.weights.copy(),
                       self.offsets.copy(), self.descriptions)
 
+    def matched_to(self, model: "Layout", source: str = "layout") -> "Layout":
+        """This layout in ``model``'s marker order, matched by name (case-insensitive), both on the
+        model's skeleton: a network reads markers by position, so a layout listing the model's markers in
+        another order is reordered, never taken as is. Markers the model lacks or lacks here, or a marker
+        skinned to other joints than the model's, are refused: the network was trained on those."""
+        mine = {n.upper(): i for i, n in enumerate(self.names)}
+        theirs = [n.upper() for n in model.names]
+        lost, extra = [n for n in model.names if n.upper() not in mine], [n for n in self.names if n.upper() not in set(theirs)]
+        if lost or extra:
+            raise PerfcapError(f"{source}: its markers are not the model's ({len(model.names)} markers); "
+                               + (f"missing {', '.join(lost)}" if lost else "")
+                               + ("; " if lost and extra else "") + (f"unknown to the model {', '.join(extra)}" if extra else ""))
+        mine_sk = self.for_skeleton(model.joint_names)
+        offsets = np.zeros_like(model.offsets)
+        for m, name in enumerate(model.names):
+            i = mine[name.upper()]
+            a = {int(j): k for k, (j, w) in enumerate(zip(model.joints[m], model.weights[m])) if w > 0}
+            b = {int(j): k for k, (j, w) in enumerate(zip(mine_sk.joints[i], mine_sk.weights[i])) if w > 0}
+            if set(a) != set(b):
+                raise PerfcapError(f"{source}: marker {name} is skinned to "
+                                   f"{', '.join(sorted(model.joint_names[j] for j in b))}, the model's to "
+                                   f"{', '.join(sorted(model.joint_names[j] for j in a))}")
+            for j, k in a.items():
+                offsets[m, k] = mine_sk.offsets[i, b[j]]
+        # The model's joints and weights (what the network was trained on), this layout's offsets.
+        return Layout(list(model.names), list(model.joint_names), model.joints.copy(), model.weights.copy(),
+                      offsets, model.descriptions)
+
     def to_json(self) -> str:
         markers = []
         for m, name in enumerate(self.names):

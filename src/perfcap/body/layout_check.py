@@ -18,9 +18,7 @@ markers, so marker placement and floor calibration cancel out. The bar: every pa
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -212,36 +210,13 @@ def check(layout: Layout, takes: list[str | Path], real_paths: list[str | Path],
     return synth, reals, [compare(synth, r) for r in reals]
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--layout", help="layout JSON (default: the built-in 41-marker CMU/HDM05 layout)")
-    p.add_argument("--takes", nargs="+", help="BVH takes to synthesize on (default: 30 Bandai takes in ../shared)")
-    p.add_argument("--num-takes", type=int, default=30, help="how many default takes (default 30)")
-    p.add_argument("--real", nargs="+", help="labelled real captures (default: 85_02 and HDM_mm_01-02_03_120)")
-    p.add_argument("--frame-step", type=int, default=2, help="use every N-th BVH frame (default 2)")
-    p.add_argument("--tolerance", type=float, default=TOLERANCE, help="relative bar (default 0.10)")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Print the table; exit 0 when every pair is within tolerance for every real take, else 1."""
+def run_check(layout_path=None, takes=None, num_takes: int = 30, real=None, frame_step: int = 2,
+              tolerance: float = TOLERANCE) -> tuple[str, bool]:
+    """The table, and whether every pair is within ``tolerance`` for every real take."""
     from perfcap.config import shared_path
-    layout = read_layout(args.layout)
-    takes = args.takes or default_takes(args.num_takes)
-    real = args.real or [shared_path(*p.split("/")) for p in REAL_TAKES]
-    synth, reals, diffs = check(layout, takes, real, max(1, args.frame_step))
-    print(format_table(synth, reals, args.tolerance))
-    ok = all(bool(np.all(np.abs(d) < args.tolerance)) for d in diffs)
-    return 0 if ok else 1
 
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="perfcap body layout-check", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    try:
-        return run(p.parse_args(argv))
-    except PerfcapError as e:
-        print(f"perfcap: error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    layout = read_layout(layout_path)
+    takes = takes or default_takes(num_takes)
+    real = real or [shared_path(*p.split("/")) for p in REAL_TAKES]
+    synth, reals, diffs = check(layout, takes, real, max(1, frame_step))
+    return format_table(synth, reals, tolerance), all(bool(np.all(np.abs(d) < tolerance)) for d in diffs)

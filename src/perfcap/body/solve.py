@@ -12,7 +12,7 @@ network as the marker configuration, and the bone lengths (limbs measured from t
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import gzip
 import os
 from dataclasses import dataclass
@@ -58,6 +58,73 @@ class Solution:
     inliers: np.ndarray | None = None  # [F, M] markers the solve used (visible and not outliers)
 
 
+@dataclass
+class SolveConfig:
+    """Every constant of the solve, in one place (``perfcap body solve --config FILE.toml`` loads one;
+    reports store it). Times are in seconds and converted with each take's frame rate, so a 120 Hz take
+    is treated as the same motion as a 30 Hz one, not as four times slower."""
+
+    # The take plan, from a sample of frames (module docstring).
+    plan_frames: int = 2000  # frames spread over the take that fix size, configuration and bone lengths
+    calibrate: bool = True  # measure this actor's marker offsets (else the layout's mean)
+    calibrate_shrink: float = 0.25  # pull of the measured offsets back to the layout mean
+    calibrate_max_cm: float = 6.0  # largest change from the mean (what the network saw in training)
+    measure_bones: bool = True  # limb lengths from the markers after one marker fit (with refine)
+    bone_frames: int = 500  # of the plan's frames
+    # Outliers.
+    distance_margin: float = 0.08  # relative widening of the training distance ranges
+    temporal_radius_s: float = 0.1  # neighbours in time that predict a sample (3 a side, spread over this)
+    temporal_threshold_cm: float = 8.0  # farther than this from every prediction: an outlier
+    # Gaps, local frame and filter.
+    max_gap_s: float = 0.1  # gaps filled from a marker's own track, and pelvis frames interpolated
+    smooth_s: float = 0.1  # Savitzky-Golay window over the network's output (at least 5 frames)
+    network_batch: int = 4096  # frames per network call
+    # Marker fit after the network (perfcap.body.refine).
+    refine: bool = True
+    refine_hz: float = 30.0  # corrections fitted at about this rate, interpolated between
+    refine_iters: int = 4  # Levenberg-Marquardt iterations
+    refine_smooth_s: float = 0.3  # Savitzky-Golay window over the corrections
+    refine_ref_s: float = 0.23  # median window of a jumping frame's neighbours
+    refine_jump_deg: float = 10.0  # a correction this far from its neighbours' median is refitted
+    prior_rot: float = 1.0  # cost per rad^2 of rotation correction
+    prior_pos: float = 0.5  # cost per cm^2 of root correction
+    huber_cm: float = 2.0  # quadratic below, linear above
+    fill_weight: float = 0.3  # weight of a gap-filled sample against a seen one
+    twist_trigger_cm: float = 8.0  # forearm restarts where its markers stay this far off ...
+    twist_min_fraction: float = 0.1  # ... in at least this share of a chunk's frames
+    twist_hold_s: float = 1.0  # a restart's choice is median-filtered over this
+    # Execution.
+    precision: str = "auto"  # network precision: auto (bf16 where the CPU has AMX), bf16, fp32
+    chunk_frames: int = 8192  # frames solved at once (memory)
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> "SolveConfig":
+        """A TOML file of any of the fields; unknown keys and wrong types are refused."""
+        from perfcap.anim.io import read_document, settings_from
+
+        cfg = settings_from(SolveConfig, read_document(path, "a TOML file of solve settings"), str(path))
+        if cfg.precision not in ("auto", "bf16", "fp32"):
+            raise PerfcapError(f"{path}: precision must be auto, bf16 or fp32")
+        return cfg
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+    def bf16(self) -> bool:
+        """Whether the network runs in bfloat16: ``precision``, or for ``auto`` what the CPU runs fast."""
+        from perfcap.config import cpu_has_fast_bf16
+
+        return cpu_has_fast_bf16() if self.precision == "auto" else self.precision == "bf16"
+
+
+def frames_of(seconds: float, rate_hz: float, odd: bool = False, minimum: int = 1) -> int:
+    """A duration in frames at ``rate_hz`` (rounded, at least ``minimum``; odd when asked, for filters)."""
+    n = max(minimum, int(round(seconds * rate_hz)))
+    return n | 1 if odd else n
+
+
 def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
     p = Path(path) if path else DEFAULT_MODEL
     try:
@@ -93,11 +160,12 @@ def remove_outliers(positions: torch.Tensor, visible: torch.Tensor, lo: np.ndarr
 
 
 def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.ndarray | None = None,
-                      radius: int = 3, threshold_cm: float = 8.0) -> np.ndarray:
+                      radius: int = 3, threshold_cm: float = 8.0, step: int = 1) -> np.ndarray:
     """Samples that no straight line through two visible neighbours in time comes near: ``[n, M]`` bool.
 
     For each frame of ``frames`` (default: all) and marker, every pair of its visible samples within
-    ``radius`` frames predicts it by linear inter- or extrapolation; a sample farther than
+    ``radius`` neighbours (every ``step``-th frame: the same span of time at any rate) predicts it by
+    linear inter- or extrapolation; a sample farther than
     ``threshold_cm`` from the best prediction is an outlier. A ghost or a shifted marker jumps away
     from its own track for a frame, which the pairwise distance test misses when the marker's few
     neighbours on the body (a hand's two) are occluded. The best of many pairs is robust to neighbours
@@ -110,11 +178,11 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     t = np.arange(f) if frames is None else np.asarray(frames)
     best = np.full((len(t), positions.shape[1]), np.inf)  # best pair's prediction error, cm
     near = np.full_like(best, np.inf)  # nearest single neighbour, cm per frame of distance + 1
-    offsets = [k for k in range(-radius, radius + 1) if k]
+    offsets = [k * step for k in range(-radius, radius + 1) if k]
     for i, a in enumerate(offsets):
         ia = np.clip(t + a, 0, f - 1)
         ok_a = visible[ia] & ((t + a >= 0) & (t + a < f))[:, None]
-        d = np.linalg.norm(positions[t] - positions[ia], axis=-1) / (1 + abs(a))
+        d = np.linalg.norm(positions[t] - positions[ia], axis=-1) / (1 + abs(a) / step)
         near = np.where(ok_a, np.minimum(near, d), near)
         for b in offsets[i + 1:]:
             ib = np.clip(t + b, 0, f - 1)
@@ -147,13 +215,15 @@ def fill_gaps(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple
     return np.where(fill[..., None], p0 + (p1 - p0) * a, positions), fill
 
 
-def find_inliers(positions: np.ndarray, missing: np.ndarray, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray
-                 ) -> torch.Tensor:
+def find_inliers(positions: np.ndarray, missing: np.ndarray, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 rate_hz: float = 30.0, cfg: SolveConfig = SolveConfig()) -> torch.Tensor:
     """The samples of ``frames`` a solve may trust, ``[n, M]`` bool: visible, on their own track in time
     (:func:`temporal_outliers`, judged with the whole take around them) and within the pairwise
     distance ranges ``lo``, ``hi`` (:func:`remove_outliers`). ``positions [F, M, 3]``, ``missing [F, M]``."""
-    vis = torch.as_tensor(~missing[frames] & ~temporal_outliers(positions, ~missing, frames))
-    return remove_outliers(torch.as_tensor(positions[frames], dtype=torch.float32), vis, lo, hi)
+    step = frames_of(cfg.temporal_radius_s / 3, rate_hz)
+    vis = torch.as_tensor(~missing[frames] & ~temporal_outliers(positions, ~missing, frames, radius=3,
+                                                                threshold_cm=cfg.temporal_threshold_cm, step=step))
+    return remove_outliers(torch.as_tensor(positions[frames], dtype=torch.float32), vis, lo, hi, cfg.distance_margin)
 
 
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -334,7 +404,7 @@ class TakePlan:
 
 
 def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, reference: TorsoReference,
-               config: np.ndarray, bf16: bool, max_gap: int = 0) -> tuple[np.ndarray, np.ndarray]:
+               config: np.ndarray, bf16: bool, max_gap: int = 0, batch: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """Local frames and the network on frames ``x [F, M, 3]`` with outlier-free ``inl [F, M]``: world
     transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered)."""
     torso = solver.layout.indices(list(TORSO_MARKERS))
@@ -342,7 +412,7 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
     ref = reference.with_offsets(torch.as_tensor(config[rigid, 0], dtype=torch.float32))
     f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
     cfg_t = torch.as_tensor(solver.layout.weights[..., None] * config, dtype=torch.float32)
-    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, bf16=bf16)
+    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16)
     n = solver.skeleton.num_joints
     g_rot = np.broadcast_to(np.eye(3), (x.shape[0], n, 3, 3)).copy()
     g_pos = np.zeros((x.shape[0], n, 3))
@@ -351,38 +421,55 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
     return g_rot, g_pos
 
 
-def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, config: np.ndarray | None,
-              calibrate: bool, bf16: bool = True, sample: int = 2000, measure_bones: bool = True,
-              bone_sample: int = 500) -> TakePlan:
-    """Actor scale, marker configuration (calibrated when asked) and bone lengths, from up to ``sample``
-    frames spread over the take, so a long take needs one pass of this and one streaming pass.
-    Bone lengths: the network's medians (:func:`actor_skeleton`), then with ``measure_bones`` the limbs
-    measured from the markers after one marker fit on up to ``bone_sample`` of those frames
-    (:func:`perfcap.body.refine.calibrate_bones`; one round: a second, from the same network start,
-    measured no better)."""
+def _refine_kw(cfg: SolveConfig, rate_hz: float) -> dict:
+    """The marker fit's settings in frames of a take at ``rate_hz``."""
+    step = max(1, int(round(rate_hz / cfg.refine_hz)))
+    fit_hz = rate_hz / step
+    return {"step": step, "iters": cfg.refine_iters, "prior_rot": cfg.prior_rot, "prior_pos": cfg.prior_pos,
+            "huber_cm": cfg.huber_cm, "jump_deg": cfg.refine_jump_deg,
+            "smooth_frames": frames_of(cfg.refine_smooth_s, fit_hz, odd=True, minimum=3),
+            "ref_frames": frames_of(cfg.refine_ref_s, fit_hz)}
+
+
+def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
+              cfg: SolveConfig = SolveConfig(), config: np.ndarray | None = None, actor=None) -> TakePlan:
+    """Actor scale, marker configuration and bone lengths, from up to ``cfg.plan_frames`` frames spread
+    over the take, so a long take needs one pass of this and one streaming pass.
+
+    The configuration: ``config [M, K, 3]`` when known; an ``actor``'s (:mod:`perfcap.body.actor`, with
+    its bone lengths); else the layout's mean, calibrated on the take with ``cfg.calibrate``. Bone
+    lengths (without an actor): the network's medians (:func:`actor_skeleton`), then with
+    ``cfg.measure_bones`` and ``cfg.refine`` the limbs measured from the markers after one marker fit
+    on up to ``cfg.bone_frames`` of those frames (:func:`perfcap.body.refine.calibrate_bones`; one
+    round: a second, from the same network start, measured no better)."""
     f = positions.shape[0]
-    idx = np.unique(np.linspace(0, f - 1, min(f, sample)).astype(np.int64))
+    bf16 = cfg.bf16()
+    idx = np.unique(np.linspace(0, f - 1, min(f, cfg.plan_frames)).astype(np.int64))
     x = torch.as_tensor(positions[idx], dtype=torch.float32)
     torso = solver.layout.indices(list(TORSO_MARKERS))
     lo, hi = take_distance_ranges(positions[idx], missing[idx], solver.dist_lo, solver.dist_hi)
-    inl = find_inliers(positions, missing, idx, lo, hi)
+    inl = find_inliers(positions, missing, idx, lo, hi, rate_hz, cfg)
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
-    cfg = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
-    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
+    if actor is not None:
+        return TakePlan(reference, actor.config.copy(), actor.skeleton, lo, hi)
+    calibrate = config is None and cfg.calibrate
+    cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
+    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
     if calibrate:
-        cfg = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy())
-        g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg, bf16)
+        cfg_z = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy(), cfg.calibrate_shrink,
+                                 cfg.calibrate_max_cm)
+        g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
     skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
-    if measure_bones:
+    if cfg.measure_bones and cfg.refine:
         # Spread-out sample frames are no sequence: no smoothing of the corrections across them; and
         # eight lengths need far fewer frames than the plan's sample.
-        b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), bone_sample)).astype(np.int64))
+        b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.bone_frames)).astype(np.int64))
         local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
         x_b, inl_b = positions[idx[b]], inl.numpy()[b]
-        fit = refine_pose(skel, solver.layout, cfg, local, root_pos, x_b, inl_b, solver.root_joint,
-                          smooth_frames=1, ref_frames=1)
-        skel = calibrate_bones(skel, solver.layout, cfg, *fit, x_b, inl_b, solver.root_joint)
-    return TakePlan(reference, cfg, skel, lo, hi)
+        kw = {**_refine_kw(cfg, rate_hz), "step": 1, "smooth_frames": 1, "ref_frames": 1}
+        fit = refine_pose(skel, solver.layout, cfg_z, local, root_pos, x_b, inl_b, solver.root_joint, **kw)
+        skel = calibrate_bones(skel, solver.layout, cfg_z, *fit, x_b, inl_b, solver.root_joint)
+    return TakePlan(reference, cfg_z, skel, lo, hi)
 
 
 @dataclass
@@ -396,40 +483,43 @@ class SolvedChunk:
 
 
 def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
-                 smooth_s: float = 0.1, bf16: bool = True, chunk_frames: int = 8192, progress: bool = False,
-                 max_gap_s: float = 0.1, refine: bool = True, refine_hz: float = 30.0, fill_weight: float = 0.3):
-    """Yield :class:`SolvedChunk` over the take. Each chunk is solved with ``window`` frames of context on
+                 cfg: SolveConfig = SolveConfig(), progress: bool = False):
+    """Yield :class:`SolvedChunk` over the take. Each chunk is solved with a filter window of context on
     both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length.
 
-    Per chunk: temporal and pairwise outlier removal, gaps up to ``max_gap_s`` filled
-    (:func:`fill_gaps`), network, Savitzky-Golay, SVD, IK. ``refine``: then fit the pose to the markers
-    (:func:`perfcap.body.refine.refine_pose`, corrections fitted at about ``refine_hz``), the filled
-    samples weighted ``fill_weight`` (interpolated, so less sure than a seen marker, but where a hand
-    has lost its markers for a frame they are all the fit has), and forearm twist restarts."""
+    Per chunk: temporal and pairwise outlier removal, gaps up to ``cfg.max_gap_s`` filled
+    (:func:`fill_gaps`), network, Savitzky-Golay, SVD, IK. With ``cfg.refine``: then fit the pose to the
+    markers (:func:`perfcap.body.refine.refine_pose`, corrections fitted at about ``cfg.refine_hz``), the
+    filled samples weighted ``cfg.fill_weight`` (interpolated, so less sure than a seen marker, but where
+    a hand has lost its markers for a frame they are all the fit has), and forearm twist restarts."""
     from tqdm import tqdm
 
     f = positions.shape[0]
-    window = max(5, int(round(smooth_s * rate_hz)) | 1)
-    pad = window
+    bf16 = cfg.bf16()
+    window = max(5, int(round(cfg.smooth_s * rate_hz)) | 1)
+    max_gap = frames_of(cfg.max_gap_s, rate_hz, minimum=0)
+    kw = _refine_kw(cfg, rate_hz)
+    twist = {"trigger_cm": cfg.twist_trigger_cm, "min_fraction": cfg.twist_min_fraction,
+             "hold_frames": frames_of(cfg.twist_hold_s, rate_hz, odd=True)}
     bar = tqdm(total=f, desc="solve", unit="frame", disable=not progress, dynamic_ncols=True)
-    for s in range(0, f, chunk_frames):
-        e = min(f, s + chunk_frames)
-        lo, hi = max(0, s - pad), min(f, e + pad)
-        inl = find_inliers(positions, missing, np.arange(lo, hi), plan.dist_lo, plan.dist_hi)
-        max_gap = int(round(max_gap_s * rate_hz))
+    for s in range(0, f, cfg.chunk_frames):
+        e = min(f, s + cfg.chunk_frames)
+        lo, hi = max(0, s - window), min(f, e + window)
+        inl = find_inliers(positions, missing, np.arange(lo, hi), plan.dist_lo, plan.dist_hi, rate_hz, cfg)
         x_filled, filled = fill_gaps(positions[lo:hi], inl.numpy(), max_gap)
         g_rot, g_pos = _raw_solve(solver, torch.as_tensor(x_filled, dtype=torch.float32),
-                                  inl | torch.as_tensor(filled), plan.reference, plan.config, bf16, max_gap=max_gap)
+                                  inl | torch.as_tensor(filled), plan.reference, plan.config, bf16, max_gap=max_gap,
+                                  batch=cfg.network_batch)
         g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
         g_pos = savgol(g_pos, window, 2)
         keep = slice(s - lo, s - lo + (e - s))
         local, root_pos, gr, gp = ik(plan.skeleton, g_rot[keep], g_pos[keep], solver.root_joint)
-        if refine:
-            step = max(1, int(round(rate_hz / refine_hz)))
-            weight = np.where(inl.numpy(), 1.0, fill_weight * filled)[keep]  # [n, M]
-            for fit in (refine_pose, twist_restarts):
-                local, root_pos = fit(plan.skeleton, solver.layout, plan.config, local, root_pos, x_filled[keep],
-                                      weight, solver.root_joint, step=step)
+        if cfg.refine:
+            weight = np.where(inl.numpy(), 1.0, cfg.fill_weight * filled)[keep]  # [n, M]
+            args = (plan.skeleton, solver.layout, plan.config)
+            local, root_pos = refine_pose(*args, local, root_pos, x_filled[keep], weight, solver.root_joint, **kw)
+            local, root_pos = twist_restarts(*args, local, root_pos, x_filled[keep], weight, solver.root_joint,
+                                             **twist, **kw)
             gr, gp = fk(local, local_positions(plan.skeleton.offsets, root_pos, solver.root_joint),
                         plan.skeleton.parents)
         bar.update(e - s)
@@ -450,25 +540,6 @@ def _check_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray
     if vis_count.max() < 4:
         raise PerfcapError(f"too few markers to solve: at most {vis_count.max()} visible in any frame")
     return positions, missing
-
-
-def solve_markers(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
-                  config: np.ndarray | None = None, calibrate: bool | None = None, smooth_s: float = 0.1,
-                  bf16: bool = True, progress: bool = False, refine: bool = True) -> Solution:
-    """Solve a take. ``positions [F, M, 3]`` cm, Y up, in the layout's marker order; ``missing [F, M]``.
-
-    ``config`` ``[M, K, 3]``: known marker offsets (default: the layout's mean, then calibrated on the
-    take unless ``calibrate=False``). ``refine=False`` skips the marker-fit refinement after the network
-    (the paper's pipeline alone: several times faster, less exact on this actor's markers).
-    """
-    positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, config, config is None if calibrate is None else calibrate, bf16,
-                     measure_bones=refine)
-    chunks = list(solve_chunks(solver, positions, missing, rate_hz, plan, smooth_s, bf16, progress=progress,
-                               refine=refine))
-    cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
-    return Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
-                    rate_hz, cat("inliers"))
 
 
 def bvh_layout(skel: Skeleton, root_joint: int) -> list[list[str]]:
@@ -502,114 +573,93 @@ def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, gl
 
 
 @dataclass
-class SolveReport:
+class SolveResult:
+    """What :func:`solve` did: the take's figures, the plan it fixed, and (when kept) the solution."""
+
     frames: int
     used: float  # fraction of marker samples the solve kept (visible and not outliers)
     marker_error_mm: np.ndarray  # [n] reconstruction error of the observed samples
-    skeleton: Skeleton
-    global_pos: np.ndarray | None  # [F, J, 3] cm, kept only when asked (previews)
+    plan: TakePlan  # the configuration and skeleton the take was solved with
+    cfg: SolveConfig
+    solution: Solution | None  # None unless kept
+
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.plan.skeleton
 
     def summary(self) -> dict:
+        from perfcap.config import precision_name
+
         e = self.marker_error_mm
         return {"frames": self.frames, "used_fraction": self.used,
                 "marker_error_mm": {"mean": float(e.mean()), "median": float(np.median(e)),
-                                    "p90": float(np.percentile(e, 90)), "p99": float(np.percentile(e, 99))}}
+                                    "p90": float(np.percentile(e, 90)), "p99": float(np.percentile(e, 99))},
+                "precision": precision_name(self.cfg.bf16()), "solve_config": self.cfg.to_dict()}
 
 
-def solve_to_bvh_file(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
-                      out: str | os.PathLike, inputs: tuple = (), calibrate: bool = True, bf16: bool = True,
-                      progress: bool = False, keep_pose: bool = False, refine: bool = True) -> SolveReport:
-    """Solve a take straight into a BVH file, chunk by chunk (bounded memory for hour-long takes),
-    written atomically; returns what was used and the marker reconstruction error."""
-    from perfcap.anim.bvh import format_bvh
+class _BvhStream:
+    """A BVH written chunk by chunk into an open text file: the header with the first chunk (the root's
+    rest offset is its first frame), then the motion rows."""
+
+    def __init__(self, fh, skeleton: Skeleton, root_joint: int, frames: int, rate_hz: float):
+        self.fh, self.root, self.frames, self.dt = fh, root_joint, frames, 1.0 / rate_hz
+        self.skel = Skeleton(list(skeleton.names), skeleton.parents.copy(), skeleton.offsets.copy(),
+                             dict(skeleton.end_sites))
+        self.chans = bvh_layout(self.skel, root_joint)
+
+    def write(self, c: SolvedChunk) -> None:
+        from perfcap.anim.bvh import format_bvh
+
+        part = Bvh(self.skel, self.chans, np.zeros((len(c.root_pos), 1)), self.dt)
+        part.motion = pose_to_channels(part, c.local_rot, local_positions(self.skel.offsets, c.root_pos, self.root))
+        if c.start == 0:
+            self.skel.offsets[self.root] = c.root_pos[0]
+            head = format_bvh(Bvh(self.skel, self.chans, part.motion[:0], self.dt))
+            self.fh.write(head.replace("Frames: 0", f"Frames: {self.frames}"))
+        fmt = " ".join(["%.6f"] * part.motion.shape[1])
+        self.fh.write("\n".join(fmt % tuple(row) for row in part.motion) + "\n")
+
+
+def solve(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
+          cfg: SolveConfig | None = None, config: np.ndarray | None = None, actor=None,
+          out: str | os.PathLike | None = None, inputs: tuple = (), keep: bool = True,
+          progress: bool = False) -> SolveResult:
+    """Solve a take: the one entry point of ``perfcap body solve``, ``solve-batch``, ``evaluate`` and the
+    benchmarks.
+
+    ``positions [F, M, 3]`` cm, Y up, in the model layout's marker order; ``missing [F, M]`` bool.
+    ``config [M, K, 3]``: known marker offsets (evaluation's ``--known-config``; users have none);
+    ``actor``: a calibrated actor (:mod:`perfcap.body.actor`); neither: the offsets are found on the take
+    (``cfg.calibrate``). ``out``: also write the BVH there, chunk by chunk and atomically (``.bvh.gz``
+    is gzipped); ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
+    file). Returns what was used, the marker reconstruction error and the solution.
+    """
     from perfcap.anim.io import atomic_path
 
+    cfg = cfg or SolveConfig()
     positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, None, calibrate, bf16, measure_bones=refine)
+    plan = plan_take(solver, positions, missing, rate_hz, cfg, config, actor)
     f = positions.shape[0]
-    skel = Skeleton(list(plan.skeleton.names), plan.skeleton.parents.copy(), plan.skeleton.offsets.copy(),
-                    dict(plan.skeleton.end_sites))
-    chans = bvh_layout(skel, solver.root_joint)
-    used, errs, poses = 0, [], []
-    out = Path(out)
-    # the suffix decides, as for write_bvh: .bvh.gz is gzip, streamed chunk by chunk like the plain text
-    opener = (lambda p: gzip.open(p, "wt", compresslevel=6)) if out.suffix == ".gz" else (lambda p: open(p, "w"))
-    with atomic_path(out, inputs) as tmp, opener(tmp) as fh:
-        for c in solve_chunks(solver, positions, missing, rate_hz, plan, bf16=bf16, progress=progress,
-                              refine=refine):
-            part = Bvh(skel, chans, np.zeros((len(c.root_pos), 1)), 1.0 / rate_hz)
-            part.motion = pose_to_channels(part, c.local_rot, local_positions(skel.offsets, c.root_pos,
-                                                                              solver.root_joint))
-            if c.start == 0:
-                skel.offsets[solver.root_joint] = c.root_pos[0]
-                head = format_bvh(Bvh(skel, chans, part.motion[:0], 1.0 / rate_hz))
-                fh.write(head.replace("Frames: 0", f"Frames: {f}"))
-            fmt = " ".join(["%.6f"] * part.motion.shape[1])
-            fh.write("\n".join(fmt % tuple(row) for row in part.motion) + "\n")
+    used, errs, chunks = 0, [], []
+    with contextlib.ExitStack() as stack:
+        writer = None
+        if out is not None:
+            out = Path(out)
+            tmp = stack.enter_context(atomic_path(out, inputs))
+            fh = stack.enter_context(gzip.open(tmp, "wt", compresslevel=6) if out.suffix == ".gz" else open(tmp, "w"))
+            writer = _BvhStream(fh, plan.skeleton, solver.root_joint, f, rate_hz)
+        for c in solve_chunks(solver, positions, missing, rate_hz, plan, cfg, progress=progress):
+            if writer:
+                writer.write(c)
             used += int(c.inliers.sum())
             sl = slice(c.start, c.start + len(c.root_pos))
             errs.append(marker_errors(solver.layout, plan.config, c.global_rot, c.global_pos, positions[sl],
                                       missing[sl]))
-            if keep_pose:
-                poses.append(c.global_pos.astype(np.float32))
-    return SolveReport(f, used / positions[..., 0].size, np.concatenate(errs), plan.skeleton,
-                       np.concatenate(poses) if keep_pose else None)
-
-
-# ---------------------------------------------------------------- CLI
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("take", help="marker take: .c3d, .trc, .csv or .npz")
-    p.add_argument("-o", "--output", required=True, help="output .bvh (or .bvh.gz)")
-    p.add_argument("--model", help="solver model file (default: the shipped model)")
-    p.add_argument("--layout", help="marker layout JSON (default: the model's layout)")
-    p.add_argument("--up", choices=["x", "y", "z"], help="up axis of the take (default: from the file type)")
-    p.add_argument("--no-calibrate", action="store_true", help="use the layout's mean marker offsets")
-    p.add_argument("--fp32", action="store_true", help="run the network in float32 instead of bfloat16")
-    p.add_argument("--no-refine", action="store_true",
-                   help="skip the marker-fit refinement after the network (faster, less exact)")
-    p.add_argument("--preview", help="also render the observed markers over the solved skeleton (.mp4 or .gif)")
-    p.add_argument("--report", help="write a JSON report (marker reconstruction error, samples used)")
-
-
-def run(args: argparse.Namespace) -> int:
-    from perfcap.anim.io import check_output
-    from perfcap.body.c3d import map_to_layout, read_markers
-    from perfcap.body.layout import read_layout
-
-    check_output(args.output, [args.take])
-    solver = load_solver(args.model)
-    if args.layout:
-        solver.layout = read_layout(args.layout).for_skeleton(solver.skeleton.names)
-        if solver.layout.num_markers != solver.model.cfg.num_markers:
-            raise PerfcapError(f"{args.layout}: {solver.layout.num_markers} markers, the model takes "
-                               f"{solver.model.cfg.num_markers}")
-    take = read_markers(args.take, up=args.up)
-    positions, missing = map_to_layout(take, solver.layout)
-    for extra in (args.preview, args.report):
-        if extra:
-            check_output(extra, [args.take, args.output])
-    rep = solve_to_bvh_file(solver, positions, missing, take.rate_hz, args.output, inputs=(args.take,),
-                            calibrate=not args.no_calibrate, bf16=not args.fp32, progress=True,
-                            keep_pose=bool(args.preview), refine=not args.no_refine)
-    e = rep.summary()["marker_error_mm"]
-    print(f"wrote {args.output}: {rep.frames} frames at {take.rate_hz:g} Hz, {rep.used * 100:.1f} % of marker "
-          f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
-          f"p90 {e['p90']:.1f}")
-    if args.report:
-        import json
-
-        from perfcap.anim.io import write_text_atomic
-
-        write_text_atomic(args.report, json.dumps({"take": str(args.take), **rep.summary()}, indent=1) + "\n",
-                          inputs=[args.take])
-    if args.preview:
-        from perfcap.body.preview import render_preview
-
-        step = max(1, int(round(take.rate_hz / 30.0)))  # previews play at about 30 fps, in real time
-        obs = np.where(missing[..., None], 0.0, positions)[::step]
-        render_preview(rep.skeleton, rep.global_pos[::step], None, obs, missing[::step], solver.layout.names,
-                       args.preview, fps=take.rate_hz / step, inputs=[args.take],
-                       title=f"{Path(args.take).name}: observed markers over the solved skeleton")
-        print(f"wrote {args.preview}")
-    return 0
+            if keep:
+                chunks.append(c)
+    sol = None
+    if keep:
+        cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
+        sol = Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
+                       rate_hz, cat("inliers"))
+    return SolveResult(f, used / positions[..., 0].size, np.concatenate(errs), plan, cfg, sol)

@@ -13,11 +13,11 @@ import argparse
 import csv
 import json
 import math
+import operator
 import os
 import sys
 import time
-import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 
 from perfcap.anim.io import atomic_path
-from perfcap.body.data import Database, NoiseConfig, Stream, load_database, split_takes
+from perfcap.body.data import Database, NoiseConfig, Stream, load_database, split_groups, split_takes
 from perfcap.body.layout import read_layout
 from perfcap.body.model import ModelConfig, Solver
 from perfcap.body.synth import ConfigNoise, ProportionNoise
@@ -52,6 +52,9 @@ class TrainConfig:
     bf16: bool = True
     seed: int = 0
     val_fraction: float = 0.05
+    # > 0: whole groups of near-duplicate takes held out for validation and for test (split_groups);
+    # 0: the older random split of takes (split_takes), validation only.
+    test_fraction: float = 0.0
     checkpoint_every: int = 1000
     log_every: int = 50
     val_batches: int = 8
@@ -67,18 +70,9 @@ class TrainConfig:
 
     @staticmethod
     def load(path: str | os.PathLike) -> "TrainConfig":
-        p = Path(path)
-        try:
-            doc = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise PerfcapError(f"{p}: no such config file") from None
-        except tomllib.TOMLDecodeError as e:
-            raise PerfcapError(f"{p}: not valid TOML ({e})") from None
-        known = {f.name for f in fields(TrainConfig)}
-        unknown = sorted(set(doc) - known)
-        if unknown:
-            raise PerfcapError(f"{p}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
-        return TrainConfig(**doc)
+        from perfcap.anim.io import read_document, settings_from
+
+        return settings_from(TrainConfig, read_document(path, "a TOML training config"), str(path))
 
 
 def _resolve(path: str) -> Path:
@@ -181,7 +175,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     ck_path = out_dir / "checkpoint.pt"
 
     db = load_database(_resolve(cfg.database))
-    train_frames, val_frames = split_takes(db, cfg.val_fraction, seed=cfg.seed)
+    train_frames, val_frames = (split_takes(db, cfg.val_fraction, seed=cfg.seed) if cfg.test_fraction <= 0 else
+                                operator.itemgetter("train", "val")(split_groups(db, cfg.val_fraction,
+                                                                                  cfg.test_fraction, cfg.seed)))
     stream = make_stream(cfg, db, train_frames, seed=cfg.seed)
     joints = solved_joints(db)
     layout = stream.layout

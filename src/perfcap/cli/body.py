@@ -1,22 +1,29 @@
-"""``perfcap body ...``: thin argument parsing over ``perfcap.body``."""
+"""``perfcap body ...``: argument parsing over ``perfcap.body``, nothing else.
+
+Every command imports its library module only when it runs, so ``perfcap --help`` does not load torch.
+"""
 
 from __future__ import annotations
 
 import argparse
 import glob
-import importlib
+import json
+import os
+import sys
 from pathlib import Path
 
 from perfcap.errors import PerfcapError
 
+TAKE_SUFFIXES = (".c3d", ".trc", ".csv", ".npz")
 
-def _bvh_paths(specs: list[str]) -> list[str]:
+
+def _paths(specs: list[str], suffixes: tuple[str, ...], what: str) -> list[str]:
+    """Files from files, folders (every file below with one of ``suffixes``) or globs."""
     out: list[str] = []
     for s in specs:
         p = Path(s)
         if p.is_dir():
-            out += sorted(glob.glob(str(p / "**" / "*.bvh"), recursive=True) +
-                          glob.glob(str(p / "**" / "*.bvh.gz"), recursive=True))
+            out += sorted(str(q) for q in p.rglob("*") if q.is_file() and q.name.lower().endswith(suffixes))
         elif any(c in s for c in "*?["):
             out += sorted(glob.glob(s, recursive=True))
         elif p.exists():
@@ -24,9 +31,61 @@ def _bvh_paths(specs: list[str]) -> list[str]:
         else:
             raise PerfcapError(f"{s}: no such file or folder")
     if not out:
-        raise PerfcapError(f"no BVH files found in {' '.join(specs)}")
+        raise PerfcapError(f"no {what} ({', '.join(suffixes)}) found in {' '.join(specs)}")
     return out
 
+
+def _bvh_paths(specs: list[str]) -> list[str]:
+    return _paths(specs, (".bvh", ".bvh.gz"), "BVH files")
+
+
+def _take_paths(specs: list[str]) -> list[str]:
+    return _paths(specs, TAKE_SUFFIXES, "marker takes")
+
+
+def _solve_config(args: argparse.Namespace):
+    """The solve settings: the ``--config`` TOML file, then the flags that override it."""
+    from dataclasses import replace
+
+    from perfcap.body.solve import SolveConfig
+
+    cfg = SolveConfig.load(args.config) if getattr(args, "config", None) else SolveConfig()
+    over = {}
+    if getattr(args, "no_calibrate", False):
+        over["calibrate"] = False
+    if getattr(args, "no_refine", False):
+        over["refine"] = False
+    if getattr(args, "fp32", False):
+        over["precision"] = "fp32"
+    return replace(cfg, **over)
+
+
+def _threads(args: argparse.Namespace) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+
+
+def _loaded(args: argparse.Namespace):
+    """The model, with a ``--layout`` matched to it by marker names."""
+    from perfcap.body.layout import read_layout
+    from perfcap.body.solve import load_solver
+
+    solver = load_solver(args.model)
+    if getattr(args, "layout", None):
+        solver.layout = read_layout(args.layout).matched_to(solver.layout, args.layout)
+    return solver
+
+
+def _read_take(args: argparse.Namespace, solver, path: str):
+    from perfcap.body.c3d import map_to_layout, read_markers
+
+    take = read_markers(path, up=args.up)
+    positions, missing = map_to_layout(take, solver.layout)
+    return take, positions, missing
+
+
+# ---------------------------------------------------------------- commands
 
 def cmd_prepare(args: argparse.Namespace) -> int:
     from perfcap.body.data import prepare_database
@@ -46,41 +105,233 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_solve(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from perfcap.anim.io import check_output, write_text_atomic
+    from perfcap.body.solve import solve
+
+    check_output(args.output, [args.take])
+    for extra in (args.preview, args.report):
+        if extra:
+            check_output(extra, [args.take, args.output])
+    cfg = _solve_config(args)
+    _threads(args)
+    solver = _loaded(args)
+    actor = None
+    if args.actor:
+        from perfcap.body.actor import read_actor
+
+        actor = read_actor(args.actor, solver)
+    take, positions, missing = _read_take(args, solver, args.take)
+    res = solve(solver, positions, missing, take.rate_hz, cfg, actor=actor, out=args.output, inputs=(args.take,),
+                keep=bool(args.preview), progress=True)
+    e = res.summary()["marker_error_mm"]
+    print(f"wrote {args.output}: {res.frames} frames at {take.rate_hz:g} Hz, {res.used * 100:.1f} % of marker "
+          f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
+          f"p90 {e['p90']:.1f}")
+    if args.report:
+        doc = {"take": str(args.take), "actor": args.actor, **res.summary()}
+        write_text_atomic(args.report, json.dumps(doc, indent=1) + "\n", inputs=[args.take])
+    if args.preview:
+        from perfcap.body.preview import render_preview
+
+        step = max(1, int(round(take.rate_hz / 30.0)))  # previews play at about 30 fps, in real time
+        obs = np.where(missing[..., None], 0.0, positions)[::step]
+        render_preview(res.skeleton, res.solution.global_pos[::step], None, obs, missing[::step], solver.layout.names,
+                       args.preview, fps=take.rate_hz / step, inputs=[args.take],
+                       title=f"{Path(args.take).name}: observed markers over the solved skeleton")
+        print(f"wrote {args.preview}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from perfcap.anim.io import check_output
+    from perfcap.body.actor import calibrate_actor, write_actor
+
+    check_output(args.output, [args.take])
+    cfg = _solve_config(args)
+    _threads(args)
+    solver = _loaded(args)
+    take, positions, missing = _read_take(args, solver, args.take)
+    actor = calibrate_actor(solver, positions, missing, take.rate_hz, cfg, source=str(args.take))
+    write_actor(args.output, actor, solver.layout.names, inputs=[args.take])
+    import numpy as np
+
+    moved = np.linalg.norm(actor.config - solver.layout.offsets, axis=-1)[solver.layout.weights > 0]
+    print(f"wrote {args.output}: {len(solver.layout.names)} marker offsets (mean {moved.mean():.1f} cm from the "
+          f"layout's, max {moved.max():.1f}) and {actor.skeleton.num_joints} bone offsets from {actor.frames} frames")
+    return 0
+
+
+def cmd_solve_batch(args: argparse.Namespace) -> int:
+    from perfcap.body.batch import format_summary, solve_batch
+
+    takes = _take_paths(args.takes)
+    cfg = _solve_config(args)
+    outcomes = solve_batch(takes, args.out, model=args.model, actor=args.actor, cfg=cfg, layout=args.layout,
+                           up=args.up, jobs=args.jobs, ray_address=args.ray,
+                           log=lambda s: print(s, file=sys.stderr))
+    print(format_summary(outcomes))
+    print(f"wrote {Path(args.out) / 'summary.json'}")
+    return 1 if any(o.status == "failed" for o in outcomes) else 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from perfcap.anim.io import write_text_atomic
+    from perfcap.body import evaluate as E
+
+    _threads(args)
+    if bool(args.takes) == bool(args.split):
+        raise PerfcapError("give --takes PATHS or --split val|test (one of them)")
+    if args.max_frames is not None and args.max_frames < 3:
+        raise PerfcapError("--max-frames must be at least 3")
+    if args.takes:
+        paths = _bvh_paths(args.takes)
+    else:
+        paths = E.find_takes(E.held_out_take_names(args.model, args.database, args.split))
+    paths = E.pick_evenly(paths, args.max_takes)
+    rep = E.evaluate_takes(paths, solver=args.solver, noise=args.noise, model_path=args.model, seed=args.seed,
+                           max_frames=args.max_frames, layout_path=args.layout, proportions=args.proportions,
+                           known_config=args.known_config, solve_config=_solve_config(args) if args.solver == "neural"
+                           else None, actor_takes=args.actor_takes, log=lambda s: print(s, file=sys.stderr),
+                           keep_errors=True)
+    rep["split"] = args.split
+    errors = rep.pop("_errors")
+    if args.report:
+        write_text_atomic(args.report, json.dumps(rep, indent=1) + "\n")
+    if args.plot:
+        E.plot_errors(errors["position_mm"], errors["orientation_deg"], args.plot,
+                      f"{args.solver} solver, noise '{args.noise}', configuration {rep['configuration']}, "
+                      f"{rep['num_takes']} takes, {rep['frames']} frames")
+    print(E.format_report(rep))
+    for out in (args.report, args.plot):
+        if out:
+            print(f"wrote {out}")
+    return 0
+
+
+def cmd_layout_check(args: argparse.Namespace) -> int:
+    from perfcap.body.layout_check import run_check
+
+    table, ok = run_check(args.layout, args.takes, args.num_takes, args.real, args.frame_step, args.tolerance)
+    print(table)
+    return 0 if ok else 1
+
+
 def _lazy(module: str, func: str):
     def run(args: argparse.Namespace) -> int:
+        import importlib
+
         return getattr(importlib.import_module(module), func)(args)
     return run
+
+
+# ---------------------------------------------------------------- arguments
+
+def _solve_args(p: argparse.ArgumentParser, output: bool = True) -> None:
+    p.add_argument("--model", help="solver model file (default: the shipped models/body/solver.pt)")
+    p.add_argument("--layout", help="marker layout JSON with the model's markers, any order, matched by name "
+                                    "(its offsets are the starting configuration; default: the model's)")
+    p.add_argument("--up", choices=["x", "y", "z"], help="up axis of the take (default: from the file type)")
+    p.add_argument("--config", help="solve settings, TOML (fields of perfcap.body.solve.SolveConfig; default: "
+                                    "the defaults, docs/body.md)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="skip the marker fit after the network (faster, less exact)")
+    p.add_argument("--fp32", action="store_true",
+                   help="run the network in float32 (default: bfloat16 where the CPU has AMX, else float32)")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                   help="torch threads (default: this machine's cores, %(default)s)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     body = sub.add_parser("body", help="robust body solving from optical markers")
     bs = body.add_subparsers(dest="command", metavar="COMMAND")
     bs.required = True
+    fmt = argparse.ArgumentDefaultsHelpFormatter
 
-    p = bs.add_parser("prepare", help="cache a BVH database into one array file for training")
+    p = bs.add_parser("prepare", help="cache a BVH database into one array file for training", formatter_class=fmt)
     p.add_argument("bvh", nargs="*", help="BVH files, folders or globs (default: the Bandai data in ../shared)")
-    p.add_argument("-o", "--output", default="cache/bandai.npz")
+    p.add_argument("-o", "--output", default="cache/bandai.npz", help="database cache to write")
     p.set_defaults(func=cmd_prepare)
 
-    p = bs.add_parser("train", help="train the solver network")
-    p.add_argument("--config", required=True, help="TOML training config")
-    p.add_argument("--no-progress", action="store_true")
+    p = bs.add_parser("train", help="train the solver network", formatter_class=fmt)
+    p.add_argument("--config", required=True, help="TOML training config (configs/body_default.toml)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
-    for name, module, help_ in (
-        ("layout-check", "perfcap.body.layout_check", "compare layout marker distances with real captures"),
-        ("preview", "perfcap.cli.body_preview", "render skeleton, clean and corrupted markers to a video"),
-        ("demo", "perfcap.cli.body_preview", "synthesize, corrupt and preview a built-in take (no ../shared)"),
-        ("solve", "perfcap.body.solve", "solve a marker take (C3D, TRC, CSV, npz) to a BVH"),
-        ("evaluate", "perfcap.body.evaluate", "evaluate a solver on held-out takes with synthetic noise"),
-    ):
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name == module:
-                continue  # not built yet
-            raise
-        p = bs.add_parser(name, help=help_)
-        adder = getattr(mod, "add_arguments" if name != "demo" else "add_demo_arguments")
-        adder(p)
-        p.set_defaults(func=getattr(mod, "run" if name != "demo" else "run_demo"))
+    p = bs.add_parser("solve", help="solve a marker take (C3D, TRC, CSV, npz) to a BVH")
+    p.add_argument("take", help="marker take: .c3d, .trc, .csv or .npz")
+    p.add_argument("-o", "--output", required=True, help="output .bvh (or .bvh.gz, gzipped)")
+    p.add_argument("--actor", help="actor profile from 'perfcap body calibrate' (default: calibrate on this take)")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="use the layout's mean marker offsets instead of calibrating on the take")
+    _solve_args(p)
+    p.add_argument("--preview", help="also render the observed markers over the solved skeleton (.mp4 or .gif)")
+    p.add_argument("--report", help="write a JSON report (marker reconstruction error, samples used, settings)")
+    p.set_defaults(func=cmd_solve)
+
+    p = bs.add_parser("calibrate", help="measure an actor's marker offsets and bone lengths on one take")
+    p.add_argument("take", help="a take of the actor (a range-of-motion take is best): .c3d, .trc, .csv or .npz")
+    p.add_argument("-o", "--output", required=True, help="actor profile to write (.json)")
+    _solve_args(p)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = bs.add_parser("solve-batch", help="solve many takes into a folder (resumable; local jobs or Ray)")
+    p.add_argument("takes", nargs="+", help="marker takes: files, folders or globs")
+    p.add_argument("--out", required=True, help="output folder: NAME.bvh and NAME.json per take, summary.json")
+    p.add_argument("--actor", help="actor profile for every take (default: calibrate on each take)")
+    p.add_argument("--no-calibrate", action="store_true", help="use the layout's mean marker offsets")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine (default 1)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run the takes as tasks on this Ray cluster ('local': start one on this machine)")
+    _solve_args(p)
+    p.set_defaults(func=cmd_solve_batch)
+
+    p = bs.add_parser("evaluate", help="evaluate a solver on held-out takes with synthetic noise", formatter_class=fmt)
+    p.add_argument("--takes", nargs="+", metavar="PATH", help="BVH takes: files, folders or globs")
+    p.add_argument("--split", choices=["val", "test"],
+                   help="the model's held-out takes: val (what choices were made on) or test (reported)")
+    p.add_argument("--max-takes", type=int, help="at most this many takes, spread evenly over the list")
+    p.add_argument("--database", help="database cache for --split (default: the model's training database)")
+    p.add_argument("--noise", choices=["none", "paper", "jitter", "gaps", "swaps", "all"], default="paper",
+                   help="marker corruption (docs/body-evaluate.md)")
+    p.add_argument("--solver", choices=["neural", "baseline"], default="neural", help="which solver")
+    p.add_argument("--known-config", action="store_true",
+                   help="hand the solver the true marker configuration (an oracle figure; default: the solver "
+                        "finds it, as for a user)")
+    p.add_argument("--actor-takes", type=int, default=0, metavar="N",
+                   help="deal the takes to actors of N takes; calibrate each on its longest, solve the rest with it")
+    p.add_argument("--seed", type=int, default=0, help="corruption and configuration seed")
+    p.add_argument("--max-frames", type=int, help="solve only the first N frames of each take")
+    p.add_argument("--proportions", action="store_true", help="also sample actor proportions per take")
+    _solve_args(p)
+    p.add_argument("--report", help="write the JSON report here")
+    p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = bs.add_parser("layout-check", help="compare layout marker distances with real captures", formatter_class=fmt)
+    p.add_argument("--layout", help="layout JSON (default: the built-in 41-marker CMU/HDM05 layout)")
+    p.add_argument("--takes", nargs="+", help="BVH takes to synthesize on (default: 30 Bandai takes in ../shared)")
+    p.add_argument("--num-takes", type=int, default=30, help="how many default takes")
+    p.add_argument("--real", nargs="+", help="labelled real captures (default: 85_02 and HDM_mm_01-02_03_120)")
+    p.add_argument("--frame-step", type=int, default=2, help="use every N-th BVH frame")
+    p.add_argument("--tolerance", type=float, default=0.10, help="relative bar")
+    p.set_defaults(func=cmd_layout_check)
+
+    p = bs.add_parser("preview", help="render skeleton, clean and corrupted markers to a video")
+    p.add_argument("take", help="a BVH take (.bvh or .bvh.gz)")
+    p.add_argument("-o", "--output", required=True, help="preview video, .mp4 or .gif")
+    p.add_argument("--layout", help="marker layout JSON (default: the 41-marker CMU/HDM05 set)")
+    p.add_argument("--noise", default="paper", help="none, paper, jitter, gaps, swaps or all (default paper)")
+    p.add_argument("--names", action="store_true", help="draw marker names")
+    p.add_argument("--max-frames", type=int, help="only the first N frames")
+    p.add_argument("--seed", type=int, default=0, help="corruption seed (default 0)")
+    p.set_defaults(func=_lazy("perfcap.cli.body_preview", "run"))
+
+    p = bs.add_parser("demo", help="synthesize, corrupt and preview a built-in take, then solve it (no ../shared)")
+    p.add_argument("-o", "--output", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--noise", default="paper", help="marker corruption (default paper)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--model", help="solver model (default: the shipped model)")
+    p.set_defaults(func=_lazy("perfcap.cli.body_preview", "run_demo"))

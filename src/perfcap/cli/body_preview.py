@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from perfcap.errors import PerfcapError
 
@@ -15,6 +14,8 @@ DEMO_TAKE = Path(__file__).resolve().parents[1] / "data" / "demo" / "demo_take.b
 
 def synthesize(bvh_path: str | Path, layout_path: str | None, noise: str, seed: int, max_frames: int | None):
     """Read a take, put sampled markers on it and corrupt them; plain arrays out."""
+    import torch
+
     from perfcap.anim.bvh import read_bvh
     from perfcap.anim.skeleton import fk
     from perfcap.body.corrupt import corrupt_sequence
@@ -33,31 +34,14 @@ def synthesize(bvh_path: str | Path, layout_path: str | None, noise: str, seed: 
     return bvh, layout, g_pos, clean, x.numpy(), occ.numpy(), z
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("take", help="a BVH take (.bvh or .bvh.gz)")
-    p.add_argument("-o", "--output", required=True, help="preview video, .mp4 or .gif")
-    p.add_argument("--layout", help="marker layout JSON (default: the 41-marker CMU/HDM05 set)")
-    p.add_argument("--noise", default="paper", help="none, paper, jitter, gaps, swaps or all")
-    p.add_argument("--names", action="store_true", help="draw marker names")
-    p.add_argument("--frames", type=int, help="only the first N frames")
-    p.add_argument("--seed", type=int, default=0)
-
-
 def run(args: argparse.Namespace) -> int:
     from perfcap.body.preview import render_preview
 
-    bvh, layout, g_pos, clean, x, occ, _ = synthesize(args.take, args.layout, args.noise, args.seed, args.frames)
+    bvh, layout, g_pos, clean, x, occ, _ = synthesize(args.take, args.layout, args.noise, args.seed, args.max_frames)
     out = render_preview(bvh.skeleton, g_pos, clean, x, occ, layout.names, args.output, fps=bvh.fps,
                          show_names=args.names, inputs=[args.take], title=f"{Path(args.take).name} noise={args.noise}")
     print(f"wrote {out} ({g_pos.shape[0]} frames, {occ.mean() * 100:.1f} % markers occluded)")
     return 0
-
-
-def add_demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", default="out/demo", help="output folder")
-    p.add_argument("--noise", default="paper")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", help="solver model (default: the shipped model)")
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -65,7 +49,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from perfcap.anim.bvh import write_bvh
     from perfcap.body.c3d import MarkerTake, write_markers
     from perfcap.body.preview import render_preview
-    from perfcap.body.solve import DEFAULT_MODEL, load_solver, solution_to_bvh, solve_markers
+    from perfcap.body.solve import DEFAULT_MODEL, load_solver, solution_to_bvh, solve
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -82,7 +66,9 @@ def run_demo(args: argparse.Namespace) -> int:
     if not model.exists():
         raise PerfcapError(f"{model}: no solver model to solve the demo with")
     solver = load_solver(model)
-    sol = solve_markers(solver, x, missing, bvh.fps, config=z)
+    # The demo's markers are synthetic, so their configuration is known; a user's take has none and
+    # 'perfcap body solve' finds it.
+    sol = solve(solver, x, missing, bvh.fps, config=z).solution
     write_bvh(out / "solved.bvh", solution_to_bvh(sol, solver.root_joint))
     err_mm = np.linalg.norm(sol.global_pos - g_pos, axis=-1)[:, solver.joints] * 10
     render_preview(sol.skeleton, sol.global_pos, clean, x, occ, layout.names, out / "solved.mp4", fps=bvh.fps,
