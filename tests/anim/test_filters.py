@@ -25,3 +25,12 @@ def test_savgol_keeps_a_parabola_and_shrinks_its_window_on_short_takes():
     x = (3 * t ** 2 - t)[:, None]
     np.testing.assert_allclose(savgol(x, 9, 2), x, atol=1e-9)  # 7 frames < window 9: window shrinks to 7
     assert np.array_equal(savgol(x[:2], 9, 2), x[:2])  # too short for any window: unchanged
+
+
+def test_savgol_is_scipys_interp_mode_on_noise():
+    from scipy.signal import savgol_filter
+
+    x = np.random.default_rng(0).normal(size=(200, 4, 3))
+    for w in (5, 9, 31):
+        np.testing.assert_allclose(savgol(x, w, 2), savgol_filter(x, w, 2, axis=0, mode="interp"), atol=1e-12)
+    assert savgol(x.astype(np.float32), 9, 2).dtype == np.float32

@@ -173,3 +173,18 @@ def test_sixd_torch_is_differentiable():
     d = torch.randn(8, 6, dtype=torch.float64, requires_grad=True)
     R.sixd_to_mat_torch(d).sum().backward()
     assert d.grad is not None and torch.isfinite(d.grad).all()
+
+
+def test_closed_forms_agree_with_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from perfcap.anim import rotations as R
+
+    q = np.random.default_rng(1).normal(size=(500, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    m = R.quat_to_mat(q)
+    np.testing.assert_allclose(R.mat_to_quat(m), np.where(q[:, :1] < 0, -q, q), atol=1e-12)
+    for order in ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"):
+        np.testing.assert_allclose(R.mat_to_euler(m, order), Rotation.from_matrix(m).as_euler(order), atol=1e-10)
+        lock = R.euler_to_mat(np.array([[0.3, np.pi / 2, 0.2], [0.1, -np.pi / 2, -0.4]]), order)
+        np.testing.assert_allclose(R.euler_to_mat(R.mat_to_euler(lock, order), order), lock, atol=1e-9)

@@ -165,3 +165,40 @@ def test_help_starts_without_torch():
             "assert 'torch' not in sys.modules, 'torch imported for --help'\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_gap_fills_fill_what_they_should(cmu):
+    from perfcap.body import gaps
+
+    take = read_markers(cmu[0])
+    x = take.positions[:120].astype(np.float64)
+    seen = np.ones(x.shape[:2], bool)
+    seen[40:70, 30] = False  # a 0.25 s gap of one marker, and a gap at the end of another
+    seen[100:, 5] = False
+    for method in ("linear", "spline", "rigid"):
+        filled, was = gaps.fill(x, seen, method, max_gap=40)
+        assert was[40:70, 30].all() and not was[seen].any(), method
+        err = np.linalg.norm(filled[40:70, 30] - x[40:70, 30], axis=-1)
+        assert err.max() < 6.0, (method, err.max())  # cm: a real track is recovered
+        assert was[100:, 5].any() == (method == "rigid")  # only rigid fill reaches past the last sample
+    short, was = gaps.fill(x, seen, "linear", max_gap=10)
+    assert not was[40:70, 30].any()  # longer than allowed: left to the network
+    none, was = gaps.fill(x, seen, "none", max_gap=40)
+    assert not was.any() and np.array_equal(none, x)
+
+
+def test_real_gap_patterns_on_a_real_take(cmu, capsys):
+    from perfcap.body.gapcheck import gap_patterns, transplant
+
+    pats = gap_patterns(300, 41, 120.0)
+    assert set(pats) == {"production", "basket", "racing"}
+    for m in pats.values():
+        assert m.shape == (300, 41) and 0 < m.mean() < 0.5
+    # a column never seen is a marker the capture did not have, not an occlusion
+    mask = np.zeros((10, 3), bool)
+    mask[:, 1] = True
+    assert not transplant(mask, 120.0, 20, 6, 120.0).any()
+    assert main(["body", "evaluate-gaps", "--takes", str(cmu[0]), "--fills", "none,linear:0.1",
+                 "--max-frames", "180", "--no-refine"]) == 0
+    out = capsys.readouterr().out
+    assert "racing / linear 0.1 s" in out and "production / none 0 s" in out

@@ -9,8 +9,9 @@ import pytest
 from perfcap.anim import rotations as R
 from perfcap.anim.bvh import read_bvh
 from perfcap.anim.skeleton import fk
+from perfcap.body.gaps import fill_linear as fill_gaps
 from perfcap.body.refine import refine_pose, solved_joints, twist_restarts
-from perfcap.body.solve import fill_gaps, load_solver, temporal_outliers
+from perfcap.body.solve import load_solver, temporal_outliers
 from perfcap.body.synth import lbs_layout
 
 

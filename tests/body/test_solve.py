@@ -97,3 +97,27 @@ def test_bad_inputs_are_one_clear_error(cmu_slice, tmp_path, capsys):
     assert main(["body", "solve", str(path), "-o", str(path)]) == 2
     assert path.read_bytes() == before
     assert not list(tmp_path.glob(".x.*"))  # no temp files left behind
+
+
+class _Payload:
+    """An object whose unpickling would run code: it would create the file named by ``path``."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_crafted_model_file_is_refused_without_running_code(cmu_slice, tmp_path, capsys):
+    import torch
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "solver.pt"
+    torch.save({"model_cfg": {}, "model": {}, "extra": _Payload(marker)}, bad)
+    path, _ = cmu_slice
+    assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(bad)]) == 2
+    assert "refused" in capsys.readouterr().err and not marker.exists()
+    (tmp_path / "junk.pt").write_bytes(b"\x80\x02junk")
+    assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(tmp_path / "junk.pt")]) == 2
+    assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(tmp_path)]) == 2

@@ -36,3 +36,13 @@ def test_split_holds_out_whole_takes(small_db):
     assert len(va) > 0 and len(tr) > 0
     assert not set(small_db.take[tr]) & set(small_db.take[va])
     assert len(tr) + len(va) == small_db.num_frames
+
+
+def test_given_configuration_is_off_the_true_one_only_when_asked(small_db, layout):
+    from perfcap.body.data import NoiseConfig
+
+    exact = Stream(small_db, layout, batch=64, seed=3).sample_world()
+    found = Stream(small_db, layout, batch=64, seed=3, noise=NoiseConfig(config_input=1.0)).sample_world()
+    assert torch.equal(exact["clean"], found["clean"])  # the same actors and markers ...
+    off = (found["config"] - exact["config"]).norm(dim=-1)[:, torch.as_tensor(layout.weights > 0)]
+    assert 0.3 < off.mean() < 2.5 and off.max() < 8.0  # ... but the given offsets are off by part of a draw (cm)

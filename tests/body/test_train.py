@@ -72,3 +72,16 @@ def test_bad_config_is_a_clear_error(tmp_path):
         TrainConfig.load(p)
     with pytest.raises(PerfcapError, match="missing.toml: no such file"):
         TrainConfig.load(tmp_path / "missing.toml")
+
+
+def test_fine_tuning_starts_from_the_given_weights(small_db_path, tmp_path):
+    train(_cfg(small_db_path, tmp_path / "a", steps=20), progress=False)
+    tuned = _cfg(small_db_path, tmp_path / "b", steps=1, lr=0.0, lr_min=0.0, init=str(tmp_path / "a" / "checkpoint.pt"),
+                 config_input_noise=0.5)
+    train(tuned, progress=False)
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0)  # lr 0: still the start's weights
+    with pytest.raises(PerfcapError, match="another shape"):
+        train(_cfg(small_db_path, tmp_path / "c", width=32, init=str(tmp_path / "a" / "checkpoint.pt")), progress=False)

@@ -8,18 +8,39 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
-from scipy.signal import savgol_filter
+
+
+@lru_cache(maxsize=32)
+def savgol_projection(window: int, order: int) -> np.ndarray:
+    """``[window, window]``: the least-squares polynomial of degree ``order`` through a window of
+    samples, evaluated at each of them (row ``window // 2`` is the classic Savitzky-Golay kernel)."""
+    t = np.arange(window, dtype=np.float64) - window // 2
+    a = t[:, None] ** np.arange(order + 1)
+    return a @ np.linalg.pinv(a)
 
 
 def savgol(x: np.ndarray, window: int = 9, order: int = 2) -> np.ndarray:
-    """Savitzky-Golay filter along frames. ``x``: ``[frames, ...]``; window shrinks for short takes."""
+    """Savitzky-Golay filter along frames. ``x``: ``[frames, ...]``; window shrinks for short takes.
+
+    The first and last ``window // 2`` frames take the polynomial fitted to the first and last window
+    (scipy's ``mode="interp"``), so the ends are smoothed, not padded. numpy only: scipy.signal costs
+    0.4 s to import, a tenth of a short solve."""
+    x = np.asarray(x)
     n = x.shape[0]
     w = min(window, n if n % 2 == 1 else n - 1)
     if w <= order:
         return x.copy()
-    return savgol_filter(x, w, order, axis=0, mode="interp")
+    p, h = savgol_projection(w, order), w // 2
+    flat = x.reshape(n, -1).astype(np.float64)
+    out = np.empty_like(flat)
+    windows = np.lib.stride_tricks.sliding_window_view(flat, w, axis=0)  # [n - w + 1, C, w]
+    out[h:n - h] = windows @ p[h]
+    out[:h] = p[:h] @ flat[:w]
+    out[n - h:] = p[h + 1:] @ flat[n - w:]
+    return out.reshape(x.shape).astype(np.result_type(x.dtype, np.float32), copy=False)
 
 
 def interp_frames(x: np.ndarray, t_src: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
@@ -38,6 +59,8 @@ def smooth(x: np.ndarray, width: float) -> np.ndarray:
     """Gaussian smoothing along frames; ``width`` is the standard deviation in frames (0: identity)."""
     if width <= 0:
         return np.asarray(x, dtype=float).copy()
+    from scipy.ndimage import gaussian_filter1d
+
     return gaussian_filter1d(np.asarray(x, dtype=float), width, axis=0, mode="nearest")
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 
 def _check_order(order: str) -> str:
@@ -76,12 +75,24 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``[..., 3, 3]`` to quaternions ``[..., 4]`` with ``w >= 0``."""
-    shape = m.shape[:-2]
-    xyzw = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()
-    q = xyzw[:, [3, 0, 1, 2]]
-    q = np.where(q[:, :1] < 0, -q, q)
-    return q.reshape(shape + (4,))
+    """Rotation matrices ``[..., 3, 3]`` to quaternions ``[..., 4]`` with ``w >= 0``.
+
+    Shepperd's method: of the four ways to read the quaternion off the matrix, each element uses the
+    one whose pivot (``4 w^2`` or ``4 x^2``, ...) is largest, so no division is near zero."""
+    m = np.asarray(m, dtype=np.float64)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    pivots = np.stack([m00 + m11 + m22, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11], axis=-1)
+    k = np.argmax(pivots, axis=-1)
+    r = np.sqrt(np.maximum(1.0 + np.take_along_axis(pivots, k[..., None], -1)[..., 0], 1e-30))
+    d = lambda a, b: m[..., a, b]  # noqa: E731
+    cands = np.stack([  # [..., 4 ways, 4] each scaled by 2 r (the pivot component's 2 r^2 / r)
+        np.stack([r * r, d(2, 1) - d(1, 2), d(0, 2) - d(2, 0), d(1, 0) - d(0, 1)], -1),
+        np.stack([d(2, 1) - d(1, 2), r * r, d(0, 1) + d(1, 0), d(0, 2) + d(2, 0)], -1),
+        np.stack([d(0, 2) - d(2, 0), d(0, 1) + d(1, 0), r * r, d(1, 2) + d(2, 1)], -1),
+        np.stack([d(1, 0) - d(0, 1), d(0, 2) + d(2, 0), d(1, 2) + d(2, 1), r * r], -1)], axis=-2)
+    q = np.take_along_axis(cands, k[..., None, None], -2)[..., 0, :] / (2.0 * r[..., None])
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
 
 
 # ---------------------------------------------------------------- Euler (any order)
@@ -100,10 +111,28 @@ def euler_to_mat(angles_rad: np.ndarray, order: str) -> np.ndarray:
 
 
 def mat_to_euler(m: np.ndarray, order: str) -> np.ndarray:
-    """Rotation matrices ``[..., 3, 3]`` to intrinsic Euler angles ``[..., 3]`` in radians."""
+    """Rotation matrices ``[..., 3, 3]`` to intrinsic Euler angles ``[..., 3]`` in radians.
+
+    Tait-Bryan orders (three different axes, BVH's) in closed form: with ``R = R_a R_b R_c`` about axes
+    ``i, j, k`` and ``s`` the parity of ``(i, j, k)``, ``b = atan2(s R_ik, |(R_ii, R_ij)|)``,
+    ``a = atan2(-s R_jk, R_kk)``, ``c = atan2(-s R_ij, R_ii)``; at gimbal lock ``c = 0`` and ``a``
+    takes the whole turn. Proper Euler
+    orders (``ZXZ``) go through scipy."""
     order = _check_order(order)
     shape = m.shape[:-2]
+    if len(set(order)) == 3:
+        i, j, k = ("XYZ".index(a) for a in order)
+        sgn = 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
+        m = np.asarray(m, dtype=np.float64)
+        cb = np.hypot(m[..., i, i], m[..., i, j])  # |cos b|, well conditioned where asin is not
+        b = np.arctan2(sgn * m[..., i, k], cb)
+        lock = cb < 1e-9
+        a = np.where(lock, np.arctan2(sgn * m[..., k, j], m[..., j, j]), np.arctan2(-sgn * m[..., j, k], m[..., k, k]))
+        c = np.where(lock, 0.0, np.arctan2(-sgn * m[..., i, j], m[..., i, i]))
+        return np.stack([a, b, c], axis=-1)
     import warnings
+
+    from scipy.spatial.transform import Rotation
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gimbal lock: scipy warns and still returns a valid solution

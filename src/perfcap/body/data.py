@@ -154,6 +154,7 @@ class NoiseConfig:
     swap_p: float = 0.05
     config: ConfigNoise = field(default_factory=ConfigNoise)
     proportions: ProportionNoise = field(default_factory=ProportionNoise)
+    config_input: float = 0.0  # the given configuration's error, a fraction of a draw's (TrainConfig)
 
 
 class Stream:
@@ -223,10 +224,18 @@ class Stream:
         x = C.swap_labels(x, g, nz.swap_p) if nz.swap_p > 0 else x
         x, occluded = C.paper_noise(x, g, nz.paper)
         visible = ~occluded
+        given = z
+        if nz.config_input > 0:
+            # What a solve has: a configuration found on the take, off the true one by some part of
+            # the spread between actors. The frame is fitted with it too, as the solve does.
+            other = sample_marker_config(self.layout, b, g, nz.config)
+            mu = torch.as_tensor(self.layout.offsets, dtype=torch.float32)
+            lam = nz.config_input * torch.rand(b, 1, 1, 1, generator=g)
+            given = z + lam * (other - mu)
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
-        ref = self.frame_reference(scale[:, self.ref_joint], z)
+        ref = self.frame_reference(scale[:, self.ref_joint], given)
         f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
-        return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": z,
+        return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": given,
                 "clean": clean, "markers": x, "visible": visible, "reference": ref,
                 "frame_rot": f_rot, "frame_t": f_t}
 

@@ -382,10 +382,9 @@ def held_out_take_names(model_path=None, database=None, split: str = "test") -> 
     cfg: dict = {}
     mp = _resolve(model_path) if model_path else REPO_ROOT / "models" / "body" / "solver.pt"
     if mp.exists():
-        try:
-            cfg = dict(torch.load(mp, map_location="cpu", weights_only=False).get("cfg") or {})
-        except Exception as e:  # noqa: BLE001 - any unreadable file is a user error here
-            raise PerfcapError(f"{mp}: not a perfcap body model ({e})") from None
+        from perfcap.body.solve import read_model_file
+
+        cfg = dict(read_model_file(mp).get("cfg") or {})
     elif model_path:
         raise PerfcapError(f"{mp}: no such model file")
     db = load_database(_resolve(database or cfg.get("database", "cache/bandai.npz")))

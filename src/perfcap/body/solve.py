@@ -25,6 +25,7 @@ from perfcap.anim import rotations as R
 from perfcap.anim.bvh import Bvh, pose_to_channels, write_bvh
 from perfcap.anim.filters import interp_frames, savgol
 from perfcap.anim.skeleton import Skeleton, fk, local_positions
+from perfcap.body import gaps
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
@@ -75,8 +76,10 @@ class SolveConfig:
     distance_margin: float = 0.08  # relative widening of the training distance ranges
     temporal_radius_s: float = 0.1  # neighbours in time that predict a sample (3 a side, spread over this)
     temporal_threshold_cm: float = 8.0  # farther than this from every prediction: an outlier
-    # Gaps, local frame and filter.
-    max_gap_s: float = 0.1  # gaps filled from a marker's own track, and pelvis frames interpolated
+    # Gaps (perfcap.body.gaps), local frame and filter.
+    gap_fill: str = "linear"  # none, linear, spline or rigid: how gaps are filled before the network
+    max_gap_s: float = 0.1  # longest gap filled
+    frame_gap_s: float = 0.1  # pelvis frames not fixed exactly are interpolated over gaps up to this
     smooth_s: float = 0.1  # Savitzky-Golay window over the network's output (at least 5 frames)
     network_batch: int = 4096  # frames per network call
     # Marker fit after the network (perfcap.body.refine).
@@ -105,6 +108,10 @@ class SolveConfig:
         cfg = settings_from(SolveConfig, read_document(path, "a TOML file of solve settings"), str(path))
         if cfg.precision not in ("auto", "bf16", "fp32"):
             raise PerfcapError(f"{path}: precision must be auto, bf16 or fp32")
+        from perfcap.body.gaps import FILLS
+
+        if cfg.gap_fill not in FILLS:
+            raise PerfcapError(f"{path}: gap_fill must be one of {', '.join(FILLS)}")
         return cfg
 
     def to_dict(self) -> dict:
@@ -125,25 +132,48 @@ def frames_of(seconds: float, rate_hz: float, odd: bool = False, minimum: int = 
     return n | 1 if odd else n
 
 
-def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
-    p = Path(path) if path else DEFAULT_MODEL
+def read_model_file(path: str | os.PathLike) -> dict:
+    """A body model file's contents, read with ``weights_only=True``: tensors and plain data, nothing
+    that runs code. A file holding other objects (an old export, or a crafted one) is refused."""
+    import pickle
+
+    p = Path(path)
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-        model = Solver(ModelConfig(**ck["model_cfg"]))
-        model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
+        ck = torch.load(p, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise PerfcapError(f"{p}: no such model file") from None
-    except (KeyError, RuntimeError, ValueError, EOFError) as e:
-        raise PerfcapError(f"{p}: not a perfcap body model ({e})") from None
+    except IsADirectoryError:
+        raise PerfcapError(f"{p}: is a folder, not a model file") from None
+    except pickle.UnpicklingError as e:
+        raise PerfcapError(f"{p}: refused: it holds objects other than tensors and plain data, which loading "
+                           f"would run as code ({str(e).splitlines()[0][:200]}); a checkpoint of your own run "
+                           "is re-exported with 'python -m perfcap.body.export CHECKPOINT OUT'") from None
+    except Exception as e:  # noqa: BLE001 - torch.load's errors on a damaged file are of many kinds
+        raise PerfcapError(f"{p}: not a perfcap body model ({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(ck, dict):
+        raise PerfcapError(f"{p}: not a perfcap body model")
+    return ck
+
+
+def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
     import json
 
+    p = Path(path) if path else DEFAULT_MODEL
+    ck = read_model_file(p)
+    try:
+        model = Solver(ModelConfig(**ck["model_cfg"]))
+        model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
+        sk = ck["skeleton"]
+        skel = Skeleton(list(sk["names"]), np.asarray(sk["parents"]), np.asarray(sk["offsets"], dtype=np.float64))
+        layout = layout_from_dict(json.loads(ck["layout_json"]), str(p))
+        reference = TorsoReference.from_dict(ck["reference"])
+        joints = [int(j) for j in ck["solved_joints"]]
+        lo, hi = np.asarray(ck["dist_lo"], dtype=np.float64), np.asarray(ck["dist_hi"], dtype=np.float64)
+        root = int(sk["root_joint"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        raise PerfcapError(f"{p}: not a perfcap body model ({type(e).__name__}: {str(e)[:200]})") from None
     model.eval()
-    sk = ck["skeleton"]
-    skel = Skeleton(sk["names"], np.array(sk["parents"]), np.array(sk["offsets"]))
-    layout = layout_from_dict(json.loads(ck["layout_json"]), str(p))
-    return LoadedSolver(model, layout.for_skeleton(skel.names), skel, int(sk["root_joint"]), list(ck["solved_joints"]),
-                        TorsoReference.from_dict(ck["reference"]),
-                        np.asarray(ck["dist_lo"]), np.asarray(ck["dist_hi"]))
+    return LoadedSolver(model, layout.for_skeleton(skel.names), skel, root, joints, reference, lo, hi)
 
 
 # ---------------------------------------------------------------- pipeline pieces
@@ -193,26 +223,6 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     # it moved: more than threshold_cm per frame of distance, plus one, is no hand at 30 Hz.
     off = np.where(np.isfinite(best), best > threshold_cm, np.isfinite(near) & (near > threshold_cm))
     return visible[t] & off
-
-
-def fill_gaps(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
-    """Short gaps of each marker filled by linear interpolation between its inlier samples on either side.
-
-    ``positions [F, M, 3]`` cm, ``inliers [F, M]`` bool; a run of at most ``max_gap`` frames without an
-    inlier sample, with one on both sides, is filled (no extrapolation at the ends). Returns the
-    positions with the gaps filled and the filled samples ``[F, M]`` bool. The network given a marker
-    missing for a frame guesses from the rest of the body, which is a guess where a limb has lost most
-    of its markers; the marker's own track either side of a short gap knows better.
-    """
-    f = positions.shape[0]
-    t = np.arange(f)[:, None]
-    prev = np.maximum.accumulate(np.where(inliers, t, -1), axis=0)  # [F, M] last inlier at or before t
-    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(inliers, t, f), 0), axis=0), 0)  # first at or after
-    fill = ~inliers & (prev >= 0) & (nxt < f) & (nxt - prev - 1 <= max_gap)
-    cols = np.arange(positions.shape[1])[None]
-    p0, p1 = positions[np.clip(prev, 0, f - 1), cols], positions[np.clip(nxt, 0, f - 1), cols]
-    a = ((t - prev) / np.maximum(nxt - prev, 1))[..., None]
-    return np.where(fill[..., None], p0 + (p1 - p0) * a, positions), fill
 
 
 def find_inliers(positions: np.ndarray, missing: np.ndarray, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -488,7 +498,7 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
     both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length.
 
     Per chunk: temporal and pairwise outlier removal, gaps up to ``cfg.max_gap_s`` filled
-    (:func:`fill_gaps`), network, Savitzky-Golay, SVD, IK. With ``cfg.refine``: then fit the pose to the
+    (:func:`perfcap.body.gaps.fill`, ``cfg.gap_fill``), network, Savitzky-Golay, SVD, IK. With ``cfg.refine``: then fit the pose to the
     markers (:func:`perfcap.body.refine.refine_pose`, corrections fitted at about ``cfg.refine_hz``), the
     filled samples weighted ``cfg.fill_weight`` (interpolated, so less sure than a seen marker, but where
     a hand has lost its markers for a frame they are all the fit has), and forearm twist restarts."""
@@ -498,18 +508,20 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
     bf16 = cfg.bf16()
     window = max(5, int(round(cfg.smooth_s * rate_hz)) | 1)
     max_gap = frames_of(cfg.max_gap_s, rate_hz, minimum=0)
+    frame_gap = frames_of(cfg.frame_gap_s, rate_hz, minimum=0)
+    pad = max(window, max_gap + 1)  # a chunk sees the whole of a gap it fills and the filter's reach
     kw = _refine_kw(cfg, rate_hz)
     twist = {"trigger_cm": cfg.twist_trigger_cm, "min_fraction": cfg.twist_min_fraction,
              "hold_frames": frames_of(cfg.twist_hold_s, rate_hz, odd=True)}
     bar = tqdm(total=f, desc="solve", unit="frame", disable=not progress, dynamic_ncols=True)
     for s in range(0, f, cfg.chunk_frames):
         e = min(f, s + cfg.chunk_frames)
-        lo, hi = max(0, s - window), min(f, e + window)
+        lo, hi = max(0, s - pad), min(f, e + pad)
         inl = find_inliers(positions, missing, np.arange(lo, hi), plan.dist_lo, plan.dist_hi, rate_hz, cfg)
-        x_filled, filled = fill_gaps(positions[lo:hi], inl.numpy(), max_gap)
+        x_filled, filled = gaps.fill(positions[lo:hi], inl.numpy(), cfg.gap_fill, max_gap)
         g_rot, g_pos = _raw_solve(solver, torch.as_tensor(x_filled, dtype=torch.float32),
-                                  inl | torch.as_tensor(filled), plan.reference, plan.config, bf16, max_gap=max_gap,
-                                  batch=cfg.network_batch)
+                                  inl | torch.as_tensor(filled), plan.reference, plan.config, bf16,
+                                  max_gap=frame_gap, batch=cfg.network_batch)
         g_rot = R.mat_orthogonalize(savgol(g_rot, window, 2))
         g_pos = savgol(g_pos, window, 2)
         keep = slice(s - lo, s - lo + (e - s))

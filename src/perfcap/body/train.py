@@ -67,6 +67,12 @@ class TrainConfig:
     marker_sigma_cm: float = 1.0
     height_sigma: float = 0.07
     group_sigma: float = 0.04
+    # The configuration the network is given is the true one moved by up to this fraction of an
+    # independent draw's deviation (uniform per sample): a solve has only the configuration it found on
+    # the take, not the true one (0: always the true one).
+    config_input_noise: float = 0.0
+    # Start from this checkpoint's weights and normalization (fine-tuning); empty: from scratch.
+    init: str = ""
 
     @staticmethod
     def load(path: str | os.PathLike) -> "TrainConfig":
@@ -83,7 +89,8 @@ def _resolve(path: str) -> Path:
 def make_stream(cfg: TrainConfig, db: Database, frames: np.ndarray, seed: int) -> Stream:
     layout = read_layout(_resolve(cfg.layout) if cfg.layout else None)
     noise = NoiseConfig(config=ConfigNoise(cfg.build_sigma, cfg.segment_sigma_cm, cfg.marker_sigma_cm),
-                        proportions=ProportionNoise(cfg.height_sigma, cfg.group_sigma))
+                        proportions=ProportionNoise(cfg.height_sigma, cfg.group_sigma),
+                        config_input=cfg.config_input_noise)
     return Stream(db, layout, frames=frames, batch=cfg.batch, seed=seed, noise=noise)
 
 
@@ -145,15 +152,30 @@ def save_checkpoint(path: Path, model: Solver, opt, step: int, cfg: TrainConfig,
                     "model_cfg": model.config_dict(), **extra}, tmp)
 
 
+def plain(x):
+    """``x`` with every numpy array (and number) made a torch tensor (a Python number): what
+    ``torch.load(weights_only=True)`` reads without unpickling any other object."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    return x
+
+
 def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
-    """A shipped model: weights (float16 by default) and everything ``solve`` needs, in one file."""
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    """A shipped model: weights (float16 by default) and everything ``solve`` needs, in one file of
+    tensors and plain data only (:func:`plain`), so it loads with ``weights_only=True``."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)  # our own checkpoint
     state = {k: (v.half() if half and v.is_floating_point() and not k.startswith(("x_", "y_")) else v)
              for k, v in ck["model"].items()}
     keep = ("model_cfg", "cfg", "step", "layout_json", "skeleton", "reference", "solved_joints",
             "dist_lo", "dist_hi", "metrics")
     with atomic_path(out) as tmp:
-        torch.save({"model": state, **{k: ck[k] for k in keep if k in ck}}, tmp)
+        torch.save({"model": state, **{k: plain(ck[k]) for k in keep if k in ck}}, tmp)
     return Path(out)
 
 
@@ -189,6 +211,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     xs, ys = zip(*(batch_tensors(stream.sample(), joints) for _ in range(cfg.norm_batches)))
     model.set_normalization(torch.cat(xs), torch.cat(ys))
     dist_lo, dist_hi = marker_distance_ranges(stream, cfg.norm_batches)
+    if cfg.init and not ck_path.exists():
+        start = torch.load(_resolve(cfg.init), map_location="cpu", weights_only=False)
+        if start.get("model_cfg") != model.config_dict():
+            raise PerfcapError(f"{cfg.init}: a model of another shape ({start.get('model_cfg')}); this config makes "
+                               f"{model.config_dict()}")
+        model.load_state_dict({k: v.float() for k, v in start["model"].items()})
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, amsgrad=cfg.amsgrad)
     step = 0
     if ck_path.exists():

@@ -211,6 +211,34 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate_gaps(args: argparse.Namespace) -> int:
+    from perfcap.anim.io import write_text_atomic
+    from perfcap.body.gapcheck import FILLS, evaluate_gaps, format_gaps
+
+    _threads(args)
+    fills = FILLS
+    if args.fills:
+        from perfcap.body.gaps import FILLS as METHODS
+
+        fills = []
+        for spec in args.fills.split(","):
+            method, _, sec = spec.partition(":")
+            if method not in METHODS:
+                raise PerfcapError(f"unknown gap fill {method!r}; choose from {', '.join(METHODS)} (as METHOD:SECONDS)")
+            try:
+                fills.append((method, float(sec) if sec else (0.0 if method == "none" else 0.1)))
+            except ValueError:
+                raise PerfcapError(f"--fills: {spec!r} is not METHOD:SECONDS") from None
+    rep = evaluate_gaps(args.takes, fills, args.max_frames, _solve_config(args), args.seed,
+                        log=lambda s: print(s, file=sys.stderr))
+    if args.report:
+        write_text_atomic(args.report, json.dumps(rep, indent=1) + "\n")
+    print(format_gaps(rep))
+    if args.report:
+        print(f"wrote {args.report}")
+    return 0
+
+
 def cmd_layout_check(args: argparse.Namespace) -> int:
     from perfcap.body.layout_check import run_check
 
@@ -309,6 +337,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", help="write the JSON report here")
     p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
     p.set_defaults(func=cmd_evaluate)
+
+    p = bs.add_parser("evaluate-gaps", help="how far real occlusion patterns move the joints of complete real takes, "
+                                            "per gap filling", formatter_class=fmt)
+    p.add_argument("--takes", nargs="+", help="complete real takes (default: CMU 85_02 and HDM05 in ../shared)")
+    p.add_argument("--fills", help="comma-separated METHOD:SECONDS, METHOD one of none, linear, spline, rigid "
+                                   "(default: none, linear:0.1, linear:1, spline:1, rigid:2)")
+    p.add_argument("--max-frames", type=int, default=1200, help="frames of each take")
+    p.add_argument("--seed", type=int, default=0, help="gap pattern seed")
+    _solve_args(p)
+    p.add_argument("--report", help="write the JSON report here")
+    p.set_defaults(func=cmd_evaluate_gaps)
 
     p = bs.add_parser("layout-check", help="compare layout marker distances with real captures", formatter_class=fmt)
     p.add_argument("--layout", help="layout JSON (default: the built-in 41-marker CMU/HDM05 layout)")
