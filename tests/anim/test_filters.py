@@ -34,3 +34,18 @@ def test_savgol_is_scipys_interp_mode_on_noise():
     for w in (5, 9, 31):
         np.testing.assert_allclose(savgol(x, w, 2), savgol_filter(x, w, 2, axis=0, mode="interp"), atol=1e-12)
     assert savgol(x.astype(np.float32), 9, 2).dtype == np.float32
+
+
+def test_running_filters_are_scipys_nearest_mode():
+    from scipy.ndimage import maximum_filter1d, median_filter, uniform_filter1d
+
+    from perfcap.anim.filters import running
+
+    x = np.random.default_rng(2).normal(size=(50, 4, 3))
+    for size in (1, 4, 7):
+        np.testing.assert_allclose(running(x, size, "median"), median_filter(x, size=(size, 1, 1), mode="nearest"))
+        np.testing.assert_allclose(running(x[:, 0, 0], size, "mean"), uniform_filter1d(x[:, 0, 0], size, mode="nearest"))
+    b = x[:, 0, 0] > 1.0
+    assert np.array_equal(running(b, 9, "max"), maximum_filter1d(b, 9)) and running(b, 9, "max").dtype == bool
+    ints = np.random.default_rng(3).integers(0, 4, 40)
+    assert np.array_equal(running(ints, 7, "median"), median_filter(ints, size=7, mode="nearest"))

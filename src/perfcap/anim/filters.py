@@ -43,6 +43,24 @@ def savgol(x: np.ndarray, window: int = 9, order: int = 2) -> np.ndarray:
     return out.reshape(x.shape).astype(np.result_type(x.dtype, np.float32), copy=False)
 
 
+def running(x: np.ndarray, size: int, how: str) -> np.ndarray:
+    """Running ``"median"``, ``"max"`` or ``"mean"`` over ``size`` frames along axis 0, the ends padded
+    with the edge values: scipy.ndimage's ``mode="nearest"``, with its window placement and its median
+    (the element of rank ``size // 2``, a sample, not a mean of two) for even sizes too. numpy only:
+    scipy.ndimage costs 0.3 s to import."""
+    x = np.asarray(x)
+    if size <= 1 or x.shape[0] == 0:
+        return x.copy()
+    left = size // 2
+    pad = [(left, size - 1 - left)] + [(0, 0)] * (x.ndim - 1)
+    win = np.lib.stride_tricks.sliding_window_view(np.pad(x, pad, mode="edge"), size, axis=0)
+    if how == "median":
+        out = np.partition(win, size // 2, axis=-1)[..., size // 2]
+    else:
+        out = {"max": np.max, "mean": np.mean}[how](win, axis=-1)
+    return out.astype(x.dtype, copy=False) if how != "mean" else out
+
+
 def interp_frames(x: np.ndarray, t_src: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
     """Linear interpolation along frames: ``x [len(t_src), ...]`` sampled at strictly increasing times ``t_src``,
     evaluated at ``t_dst`` (held constant outside ``t_src``'s range); returns ``[len(t_dst), ...]``."""

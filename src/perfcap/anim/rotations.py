@@ -161,13 +161,31 @@ def sixd_to_mat(d: np.ndarray) -> np.ndarray:
     return np.stack([c0, c1, c2], axis=-1)
 
 
-def mat_orthogonalize(m: np.ndarray) -> np.ndarray:
-    """Nearest rotation (Frobenius) to each ``[..., 3, 3]`` matrix, by SVD with ``det = +1``."""
+def _orthogonalize_svd(m: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(m)
     d = np.sign(np.linalg.det(u @ vt))
     u = u.copy()
     u[..., :, 2] *= d[..., None]
     return u @ vt
+
+
+def mat_orthogonalize(m: np.ndarray, iters: int = 5) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each ``[..., 3, 3]`` matrix.
+
+    Near-rotations (a filtered rotation track) take Bjorck's iteration ``X <- X (3 I - X^T X) / 2``,
+    which converges quadratically to the polar factor, the nearest orthogonal matrix, at a fraction of
+    an SVD's cost; any matrix it leaves unconverged or reflected goes through the SVD with ``det = +1``."""
+    m = np.asarray(m, dtype=np.float64)
+    xt = torch.from_numpy(m.reshape(-1, 3, 3))  # torch: batched 3x3 products several times numpy's speed
+    eye = torch.eye(3, dtype=xt.dtype)
+    for _ in range(iters):
+        xt = xt @ (1.5 * eye - 0.5 * (xt.transpose(-1, -2) @ xt))
+    off = (xt.transpose(-1, -2) @ xt - eye).abs().amax((-1, -2))
+    bad = (~(off < 1e-10) | (torch.linalg.det(xt) < 0)).numpy().reshape(m.shape[:-2])
+    x = xt.numpy().reshape(m.shape)
+    if bad.any():
+        x[bad] = _orthogonalize_svd(m[bad])
+    return x
 
 
 def mat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.ndimage import maximum_filter1d, median_filter, uniform_filter1d
 
 from perfcap.anim import rotations as R
-from perfcap.anim.filters import interp_frames, savgol
+from perfcap.anim.filters import interp_frames, running, savgol
 from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body.layout import Layout
 
@@ -175,8 +174,8 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
         # fit it again with the prior centred on the neighbours' median correction instead of on the
         # network, so time decides what this frame's markers cannot.
         if nf >= 3 and ref_frames > 1:
-            theta_ref = torch.as_tensor(median_filter(theta_all.numpy(), size=(ref_frames, 1, 1), mode="nearest"))
-            t_ref = torch.as_tensor(median_filter(t_all.numpy(), size=(ref_frames, 1), mode="nearest"))
+            theta_ref = torch.as_tensor(running(theta_all.numpy(), ref_frames, "median"))
+            t_ref = torch.as_tensor(running(t_all.numpy(), ref_frames, "median"))
             jump = (theta_all - theta_ref).norm(dim=-1).amax(-1)  # [nf] rad
             bad = torch.nonzero(jump > np.radians(jump_deg))[:, 0]
             for b0 in range(0, len(bad), block):
@@ -270,8 +269,9 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
     every = np.ones(len(best_rot), bool)
 
     def marker_error(rot, pos, rows):  # [n, M] cm over the frames ``rows``
-        g_rot, g_pos = fk(rot[rows], local_positions(skel.offsets, pos[rows], root_joint), skel.parents)
-        return np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config) - positions[rows], axis=-1)
+        g_rot, g_pos = fk(rot[rows].astype(np.float32), local_positions(skel.offsets, pos[rows], root_joint)
+                          .astype(np.float32), skel.parents)  # float32: a residual in cm needs no more
+        return np.linalg.norm(lbs_layout(g_rot, g_pos, layout, config.astype(np.float32)) - positions[rows], axis=-1)
 
     def residual(err, seg, rows):  # [F] cm: the segment's mean over seen markers; inf where none or not fitted
         w = vis[rows][:, seg]
@@ -293,10 +293,10 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
             continue
         # The choice is median-filtered over hold_frames, so a restart can only win where most of a
         # window is off: only those stretches (and the filter's reach around them) are fitted again.
-        off = uniform_filter1d((res[0] > trigger_cm).astype(np.float64), size=hold_frames, mode="nearest") >= 0.5
+        off = running((res[0] > trigger_cm).astype(np.float64), hold_frames, "mean") >= 0.5
         if not off.any():
             continue
-        redo = maximum_filter1d(off, size=2 * hold_frames + 1)
+        redo = running(off, 2 * hold_frames + 1, "max")
         axis = skel.offsets[skel.children(j)[0]] / np.linalg.norm(skel.offsets[skel.children(j)[0]])
         tries = [(best_rot, best_pos)]
         for a in angles_deg:
@@ -306,7 +306,7 @@ def twist_restarts(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot
                                      frames=redo, **refine_kw))
             res.append(residual(marker_error(*tries[-1], redo), seg, redo))
         choice = np.argmin(np.nan_to_num(np.stack(res), posinf=1e9), axis=0)
-        choice = median_filter(choice, size=hold_frames, mode="nearest")
+        choice = running(choice, hold_frames, "median")
         for c in np.unique(choice):
             sel = choice == c
             best_rot[sel], best_pos[sel] = tries[c][0][sel], tries[c][1][sel]

@@ -70,6 +70,7 @@ class SolveConfig:
     calibrate: bool = True  # measure this actor's marker offsets (else the layout's mean)
     calibrate_shrink: float = 0.25  # pull of the measured offsets back to the layout mean
     calibrate_max_cm: float = 6.0  # largest change from the mean (what the network saw in training)
+    calibrate_rounds: int = 1  # network solve and offset fit, alternated this many times
     measure_bones: bool = True  # limb lengths from the markers after one marker fit (with refine)
     bone_frames: int = 500  # of the plan's frames
     # Outliers.
@@ -89,8 +90,11 @@ class SolveConfig:
     refine_smooth_s: float = 0.3  # Savitzky-Golay window over the corrections
     refine_ref_s: float = 0.23  # median window of a jumping frame's neighbours
     refine_jump_deg: float = 10.0  # a correction this far from its neighbours' median is refitted
-    prior_rot: float = 1.0  # cost per rad^2 of rotation correction
-    prior_pos: float = 0.5  # cost per cm^2 of root correction
+    # The fit's pull toward the network: the configuration a solve finds is centimetres off, and fitting
+    # the markers exactly with it moves the joints by as much (20 and 2 chosen on validation: p90 21.2
+    # -> 20.8 mm, 10.8 -> 8.9 deg with the configuration found; the older 1 and 0.5 suit a known one).
+    prior_rot: float = 20.0  # cost per rad^2 of rotation correction
+    prior_pos: float = 2.0  # cost per cm^2 of root correction
     huber_cm: float = 2.0  # quadratic below, linear above
     fill_weight: float = 0.3  # weight of a gap-filled sample against a seen one
     twist_trigger_cm: float = 8.0  # forearm restarts where its markers stay this far off ...
@@ -243,14 +247,12 @@ def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndar
     own way (a back-waist marker 10 cm lower, a shin marker near the ankle); without this every frame of
     its takes would lose those markers as outliers. Real outliers are rare per pair, so the median
     ignores them. ``positions [F, M, 3]``, ``missing [F, M]`` (a sample of frames is enough)."""
-    import warnings
-
     x = torch.as_tensor(positions, dtype=torch.float32)
     both = ~missing[:, :, None] & ~missing[:, None, :]
-    d = np.where(both, torch.cdist(x, x).numpy(), np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # pairs never seen together keep the training range
-        med = np.nanmedian(d, axis=0)
+    d = torch.where(torch.as_tensor(both), torch.cdist(x, x), torch.tensor(float("nan")))
+    # torch's nanmedian (the lower median of an even count) is many times numpy's; pairs never seen
+    # together give NaN and keep the training range.
+    med = torch.nanmedian(d, dim=0).values.double().numpy()
     shift = np.where((both.sum(0) >= min_frames) & np.isfinite(med), med - (lo + hi) / 2, 0.0)
     return np.minimum(lo, lo + shift), np.maximum(hi, hi + shift)
 
@@ -465,7 +467,7 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     calibrate = config is None and cfg.calibrate
     cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
     g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
-    if calibrate:
+    for _ in range(cfg.calibrate_rounds if calibrate else 0):
         cfg_z = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy(), cfg.calibrate_shrink,
                                  cfg.calibrate_max_cm)
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
@@ -580,7 +582,8 @@ def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, gl
     observed positions ``[F, M, 3]`` where not ``missing [F, M]``."""
     from perfcap.body.synth import lbs_layout
 
-    x = lbs_layout(global_rot, global_pos, layout, config)
+    f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731 - mm of error need no float64
+    x = lbs_layout(f32(global_rot), f32(global_pos), layout, f32(config))
     return (np.linalg.norm(x - positions, axis=-1)[~missing] * 10.0).astype(np.float32)
 
 

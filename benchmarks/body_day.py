@@ -1,0 +1,76 @@
+"""The speed of a real capture day (issue 12, item 5): a real 1-minute 120 Hz take, end to end.
+
+The take is the real HDM05 capture (``HDM_mm_01-02_03_120.c3d``, 33 s at 120 Hz, 44 points) played
+forward then backward to 7,200 frames (no jump at the seam), written as a C3D. Timed as a user runs it,
+a fresh process each time (start-up, reading the C3D, the take plan with its calibration, the solve,
+the BVH): ``perfcap body solve``, then ``perfcap body solve --actor`` with an actor calibrated once
+on the same take, and ``perfcap --help``. Median of ``--runs`` runs; prints the CPU, the precision and
+the threads with every figure.
+
+    python benchmarks/body_day.py [--runs 3] [--threads 2]
+"""
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from perfcap.config import cpu_has_fast_bf16, cpu_name, precision_name, shared_path
+
+PERFCAP = [sys.executable, "-m", "perfcap"]
+
+
+def make_take(out: Path, frames: int = 7200) -> None:
+    import ezc3d
+
+    src = ezc3d.c3d(str(shared_path("data", "mocap", "real", "HDM_mm_01-02_03_120.c3d")))
+    pts = src["data"]["points"]
+    n = pts.shape[2]
+    cyc = np.arange(frames) % (2 * n)
+    idx = np.where(cyc < n, cyc, 2 * n - 1 - cyc)
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [120.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(src["parameters"]["POINT"]["LABELS"]["value"])
+    c["parameters"]["POINT"]["UNITS"]["value"] = list(src["parameters"]["POINT"]["UNITS"]["value"])
+    c["data"]["points"] = pts[:, :, idx]
+    c.write(str(out))
+
+
+def timed(cmd: list[str], runs: int) -> float:
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+    where = f"{cpu_name()}, {args.threads} threads, network {precision_name(cpu_has_fast_bf16())}"
+    with tempfile.TemporaryDirectory() as d:
+        take, out, actor = Path(d) / "take.c3d", Path(d) / "take.bvh", Path(d) / "actor.json"
+        make_take(take)
+        frames = 7200
+        th = ["--threads", str(args.threads)]
+        t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), *th], args.runs)
+        print(f"perfcap body solve, real 1-minute 120 Hz take ({frames} frames), whole process: {t:.2f} s = "
+              f"{frames / t:,.0f} frames/s ({where})")
+        subprocess.run(PERFCAP + ["body", "calibrate", str(take), "-o", str(actor), *th], check=True, capture_output=True)
+        t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), "--actor", str(actor), *th], args.runs)
+        print(f"perfcap body solve --actor (calibrated once), same take: {t:.2f} s = {frames / t:,.0f} frames/s ({where})")
+        t = timed(PERFCAP + ["--help"], args.runs)
+        print(f"perfcap --help: {t:.2f} s ({cpu_name()})")
+
+
+if __name__ == "__main__":
+    main()
