@@ -202,3 +202,11 @@ def test_real_gap_patterns_on_a_real_take(cmu, capsys):
                  "--max-frames", "180", "--no-refine"]) == 0
     out = capsys.readouterr().out
     assert "racing / linear 0.1 s" in out and "production / none 0 s" in out
+
+
+def test_solve_batch_in_two_local_processes(cmu, tmp_path):
+    from perfcap.body.batch import solve_batch
+
+    outcomes = solve_batch([str(p) for p in cmu], tmp_path / "jobs", cfg=SolveConfig(refine=False), jobs=2)
+    assert [o.status for o in outcomes] == ["solved", "solved"], [o.error for o in outcomes]
+    assert read_bvh(tmp_path / "jobs" / "take0.bvh").num_frames == 180

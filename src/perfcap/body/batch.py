@@ -133,9 +133,16 @@ def solve_batch(takes: list[str], out_dir: str | os.PathLike, model=None, actor=
     elif todo and jobs > 1:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(min(jobs, len(todo)), initializer=_pool_init, initargs=(load_args,)) as pool:
+        pool = mp.get_context("spawn").Pool(min(jobs, len(todo)), initializer=_pool_init, initargs=(load_args,))
+        try:
             for i, o in zip(todo, pool.imap(_pool_solve, [(takes[i], str(out), up) for i in todo])):
                 done(i, o)
+            pool.close()  # let the workers finish and exit: terminating them leaks their semaphores
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
     elif todo:
         _load(*load_args)
         for i in todo:
