@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from perfcap.body.c3d import map_to_layout, read_markers
-from perfcap.body.model import Solver
 from perfcap.body.solve import SolveConfig, load_solver, solve
 from perfcap.config import cpu_name, precision_name, shared_path
 

@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from perfcap.anim.bvh import read_bvh
 from perfcap.body.c3d import MarkerTake, read_markers, write_markers
-from perfcap.body.layout import read_layout, write_layout
+from perfcap.body.layout import write_layout
 from perfcap.body.solve import SolveConfig, _refine_kw, frames_of, load_solver, solve
 from perfcap.cli.main import main
 from perfcap.config import shared_path

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from perfcap.anim import rotations as R
-from perfcap.anim.bvh import Bvh, pose_to_channels, write_bvh
-from perfcap.anim.filters import interp_frames, savgol
+from perfcap.anim.bvh import Bvh, pose_to_channels
+from perfcap.anim.filters import savgol
 from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body import gaps
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
