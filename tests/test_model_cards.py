@@ -1,4 +1,4 @@
-"""Every shipped model and data file under models/ has its card beside it (STEM.md: solver.pt -> solver.md), and the card is the
+"""Every shipped model and data file under models/ has its card beside it (STEM.card.md: solver.pt -> solver.card.md), and the card is the
 card of that very file: its sha256 and size, and the fields a reproduction needs."""
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def test_there_are_shipped_models():
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda p: str(p.relative_to(REPO_ROOT)))
 def test_card_beside_the_model_matches_it(model):
-    card = model.with_suffix(".md")
+    card = model.with_suffix(".card.md")
     assert card.is_file(), f"{model.name} has no card {card.name} beside it"
     text = card.read_text()
     rows = dict(re.findall(r"^\| (File|Data|Split|Command|Steps|Wall time|Metrics) \| (.+) \|$", text, re.M))
