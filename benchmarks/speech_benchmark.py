@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from perfcap.config import cpu_name
+
 CHILD = r"""
 import json, resource, sys, time
 import torch
@@ -60,16 +62,6 @@ def make_file(path: Path, minutes: float, rate: int) -> float:
             f.write(a[:k])
             done += k
     return n / rate
-
-
-def cpu_name() -> str:
-    """The CPU model and whether it has AMX (bf16 matmul fast) from /proc/cpuinfo: every figure names it."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown CPU"
-    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown CPU")
-    return f"{name} ({'AMX' if 'amx_bf16' in info else 'no AMX'})"
 
 
 def main() -> None:

@@ -31,16 +31,17 @@ def shared_path(*parts: str, must_exist: bool = True) -> Path:
 
 
 def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), for every printed speed figure."""
+    """The CPU's model name and whether it has AMX (bf16 matmul fast), from ``/proc/cpuinfo``: every
+    printed speed figure names it."""
     import platform
 
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        info = Path("/proc/cpuinfo").read_text()
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return platform.processor() or platform.machine()
+    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
+                platform.machine())
+    return f"{name} ({'AMX' if 'amx_bf16' in info else 'no AMX'})"
 
 
 def cpu_has_fast_bf16() -> bool:

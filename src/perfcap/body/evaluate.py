@@ -222,6 +222,7 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
         raise PerfcapError("no takes to evaluate")
     loaded = None
     if solver == "neural":
+        from perfcap.body.actor import calibrate_actor
         from perfcap.body.solve import SolveConfig, load_solver, solve
 
         loaded = load_solver(model_path)
@@ -247,8 +248,6 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
     for g, cal_path in calibration.items():
         p, cfg_z, scale, _ = next(x for x in plan if x[3] == g and x[0] == cal_path)
         case = make_case(p, layout, noise, seed, max_frames, True, gaps, config=cfg_z, scale=scale)
-        from perfcap.body.actor import calibrate_actor
-
         actors[g] = calibrate_actor(loaded, case.positions, case.missing, case.rate_hz, solve_config, source=case.name)
     for i, (p, cfg_z, scale, g) in enumerate(plan):
         if g >= 0 and calibration.get(g) == p:
@@ -327,10 +326,11 @@ def _deal_actors(paths: list[str], layout: Layout, per_actor: int, seed: int):
     plan, calibration = [], {}
     for g, members in enumerate(groups):
         gen = torch.Generator().manual_seed(take_seed(seed, f"actor-{g}"))
-        skel = read_bvh(members[0]).skeleton
+        takes = {p: read_bvh(p) for p in members}
+        skel = takes[members[0]].skeleton
         scale = sample_proportions(skel, 1, gen)[0].numpy().astype(np.float64)
         cfg_z = sample_marker_config(layout.for_skeleton(skel.names), 1, gen)[0].numpy().astype(np.float64)
-        calibration[g] = max(members, key=lambda p: read_bvh(p).num_frames)
+        calibration[g] = max(members, key=lambda p: takes[p].num_frames)
         plan += [(p, cfg_z, scale, g) for p in members]
     return plan, calibration
 

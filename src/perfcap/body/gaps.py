@@ -5,8 +5,8 @@ limb has lost most of its markers. Classic gap filling (what Vicon, Motive and S
 knows better where it applies:
 
 - ``linear``: straight line between the samples either side of the gap;
-- ``spline``: a monotone cubic (PCHIP) through two samples either side, so the fill keeps the track's
-  velocity at both ends;
+- ``spline``: a cubic Hermite segment between the samples either side, with the track's velocity there
+  (from the next sample out), so the fill leaves and joins the track smoothly;
 - ``rigid``: the marker carried by the markers that move rigidly with it (rigid-body fill): for each
   frame of the gap, the rigid motion of its donors (the visible markers whose distance to it varied
   least over the take) from the nearest frame where it and they were all seen, applied to it there.
@@ -33,27 +33,29 @@ def gap_bounds(inliers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return prev, nxt
 
 
-def fill_linear(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gaps of at most ``max_gap`` frames by a straight line between the inlier samples either side."""
+def fill_linear(positions: np.ndarray, inliers: np.ndarray, max_gap: int, bounds=None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Gaps of at most ``max_gap`` frames by a straight line between the inlier samples either side
+    (``bounds``: :func:`gap_bounds` of ``inliers`` when the caller has it)."""
     f = positions.shape[0]
     t = np.arange(f)[:, None]
-    prev, nxt = gap_bounds(inliers)
-    fill = ~inliers & (prev >= 0) & (nxt < f) & (nxt - prev - 1 <= max_gap)
+    prev, nxt = gap_bounds(inliers) if bounds is None else bounds
+    was = ~inliers & (prev >= 0) & (nxt < f) & (nxt - prev - 1 <= max_gap)
     cols = np.arange(positions.shape[1])[None]
     p0, p1 = positions[np.clip(prev, 0, f - 1), cols], positions[np.clip(nxt, 0, f - 1), cols]
     a = ((t - prev) / np.maximum(nxt - prev, 1))[..., None]
-    return np.where(fill[..., None], p0 + (p1 - p0) * a, positions), fill
+    return np.where(was[..., None], p0 + (p1 - p0) * a, positions), was
 
 
 def fill_spline(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
     """Gaps of at most ``max_gap`` frames by cubic Hermite segments: the end samples and the track's
     velocity there (from the neighbouring inlier sample, or none at a lone one)."""
     f = positions.shape[0]
-    filled, fill = fill_linear(positions, inliers, max_gap)
-    if not fill.any():
-        return filled, fill
     prev, nxt = gap_bounds(inliers)
-    frames, markers = np.nonzero(fill)
+    filled, was = fill_linear(positions, inliers, max_gap, (prev, nxt))
+    if not was.any():
+        return filled, was
+    frames, markers = np.nonzero(was)
     a, b = prev[frames, markers], nxt[frames, markers]
 
     def velocity(at, step):  # per frame, from the inlier sample beside ``at`` on the far side of the gap
@@ -70,15 +72,18 @@ def fill_spline(positions: np.ndarray, inliers: np.ndarray, max_gap: int) -> tup
     p0, p1 = positions[a, markers], positions[b, markers]
     h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
     filled[frames, markers] = h00 * p0 + h10 * n[:, None] * va + h01 * p1 + h11 * n[:, None] * vb
-    return filled, fill
+    return filled, was
 
 
 def rigid_donors(positions: np.ndarray, inliers: np.ndarray, count: int = 3, min_frames: int = 30) -> np.ndarray:
     """``[M, count]`` per marker the markers whose distance to it varied least over the take (the std
     of the distance over the frames both are seen in; ``-1`` where too few other markers qualify)."""
+    import torch
+
     m = positions.shape[1]
     both = inliers[:, :, None] & inliers[:, None, :]  # [F, M, M]
-    d = np.linalg.norm(positions[:, :, None] - positions[:, None, :], axis=-1)
+    x = torch.as_tensor(np.asarray(positions, dtype=np.float64))
+    d = torch.cdist(x, x).numpy()  # without the [F, M, M, 3] differences a norm over them would hold
     n = both.sum(0)
     mean = (d * both).sum(0) / np.maximum(n, 1)
     std = np.sqrt(np.maximum((d**2 * both).sum(0) / np.maximum(n, 1) - mean**2, 0.0))
@@ -107,7 +112,7 @@ def fill_rigid(positions: np.ndarray, inliers: np.ndarray, max_gap: int, donors:
     f, m = inliers.shape
     donors = rigid_donors(positions, inliers) if donors is None else donors
     prev, nxt = gap_bounds(inliers)
-    filled, fill = positions.copy(), np.zeros_like(inliers)
+    filled, was = positions.copy(), np.zeros_like(inliers)
     for k in range(m):
         dk = donors[k]
         if (dk < 0).any():
@@ -126,8 +131,8 @@ def fill_rigid(positions: np.ndarray, inliers: np.ndarray, max_gap: int, donors:
             continue
         rot, t = _kabsch(positions[ref][:, dk], positions[frames][:, dk])
         filled[frames, k] = np.einsum("nab,nb->na", rot, positions[ref, k]) + t
-        fill[frames, k] = True
-    return filled, fill
+        was[frames, k] = True
+    return filled, was
 
 
 def fill(positions: np.ndarray, inliers: np.ndarray, method: str, max_gap: int) -> tuple[np.ndarray, np.ndarray]:

@@ -564,17 +564,6 @@ def bvh_layout(skel: Skeleton, root_joint: int) -> list[list[str]]:
             for j in range(skel.num_joints)]
 
 
-def solution_to_bvh(sol: Solution, root_joint: int) -> Bvh:
-    """A BVH of a solution at the take's frame rate."""
-    skel = Skeleton(list(sol.skeleton.names), sol.skeleton.parents.copy(), sol.skeleton.offsets.copy(),
-                    dict(sol.skeleton.end_sites))
-    skel.offsets[root_joint] = sol.root_pos[0]
-    chans = bvh_layout(skel, root_joint)
-    bvh = Bvh(skel, chans, np.zeros((sol.global_rot.shape[0], sum(len(c) for c in chans))), 1.0 / sol.rate_hz)
-    bvh.motion = pose_to_channels(bvh, sol.local_rot, local_positions(skel.offsets, sol.root_pos, root_joint))
-    return bvh
-
-
 def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, global_pos: np.ndarray,
                   positions: np.ndarray, missing: np.ndarray) -> np.ndarray:
     """Marker reconstruction error (mm) of the observed samples ``[n]``: markers re-synthesized from the

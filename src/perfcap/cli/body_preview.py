@@ -46,10 +46,9 @@ def run(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """Built-in take -> markers -> corruption -> preview; then solve the corrupted markers and compare."""
-    from perfcap.anim.bvh import write_bvh
     from perfcap.body.c3d import MarkerTake, write_markers
     from perfcap.body.preview import render_preview
-    from perfcap.body.solve import DEFAULT_MODEL, load_solver, solution_to_bvh, solve
+    from perfcap.body.solve import DEFAULT_MODEL, load_solver, solve
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -68,8 +67,7 @@ def run_demo(args: argparse.Namespace) -> int:
     solver = load_solver(model)
     # The demo's markers are synthetic, so their configuration is known; a user's take has none and
     # 'perfcap body solve' finds it.
-    sol = solve(solver, x, missing, bvh.fps, config=z).solution
-    write_bvh(out / "solved.bvh", solution_to_bvh(sol, solver.root_joint))
+    sol = solve(solver, x, missing, bvh.fps, config=z, out=out / "solved.bvh").solution
     err_mm = np.linalg.norm(sol.global_pos - g_pos, axis=-1)[:, solver.joints] * 10
     render_preview(sol.skeleton, sol.global_pos, clean, x, occ, layout.names, out / "solved.mp4", fps=bvh.fps,
                    title="solved skeleton over the corrupted markers")
