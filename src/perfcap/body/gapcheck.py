@@ -64,15 +64,20 @@ def gap_patterns(frames: int, markers: int, rate_hz: float, seed: int = 0) -> di
 
 
 def evaluate_gaps(takes: list[str] | None = None, fills=FILLS, max_frames: int | None = 1200, cfg=None,
-                  seed: int = 0, log=None) -> dict:
+                  seed: int = 0, model=None, layout=None, log=None) -> dict:
     """The deviation table (module docstring) as a dict: per take, pattern and fill the stats of the
-    joint deviation (mm) and the missing fraction; ``summary`` pools the takes per pattern and fill."""
+    joint deviation (mm) and the missing fraction; ``summary`` pools the takes per pattern and fill.
+    ``model``, ``layout``: as for ``perfcap body solve`` (default the shipped model and its layout)."""
     from perfcap.body.c3d import map_to_layout, read_markers
     from perfcap.body.solve import SolveConfig, load_solver, solve
     from perfcap.config import shared_path
 
     cfg = cfg or SolveConfig()
-    solver = load_solver()
+    solver = load_solver(model)
+    if layout:
+        from perfcap.body.layout import read_layout
+
+        solver.layout = read_layout(layout).matched_to(solver.layout, str(layout))
     paths = takes or [str(shared_path(*p.split("/"))) for p in COMPLETE_TAKES]
     rows, pooled = [], {}
     for path in paths:
@@ -104,7 +109,8 @@ def evaluate_gaps(takes: list[str] | None = None, fills=FILLS, max_frames: int |
                     log(f"{row['take']} {pattern:<10} {key:<12} missing {row['missing_fraction']:.0%}: "
                         + (f"mean {d['mean']:.1f} p99 {d['p99']:.1f} mm" if d else row["error"]))
     summary = {f"{p} / {k}": error_stats(np.concatenate(v)) for (p, k), v in pooled.items()}
-    return {"takes": [Path(p).name for p in paths], "max_frames": max_frames, "seed": seed,
+    return {"takes": [Path(p).name for p in paths], "model": str(model) if model else "models/body/solver.pt",
+            "max_frames": max_frames, "seed": seed,
             "solve_config": cfg.to_dict(), "rows": rows, "summary": summary}
 
 

@@ -229,8 +229,8 @@ def cmd_evaluate_gaps(args: argparse.Namespace) -> int:
                 fills.append((method, float(sec) if sec else (0.0 if method == "none" else 0.1)))
             except ValueError:
                 raise PerfcapError(f"--fills: {spec!r} is not METHOD:SECONDS") from None
-    rep = evaluate_gaps(args.takes, fills, args.max_frames, _solve_config(args), args.seed,
-                        log=lambda s: print(s, file=sys.stderr))
+    rep = evaluate_gaps(args.takes, fills, args.max_frames, _solve_config(args), args.seed, model=args.model,
+                        layout=args.layout, log=lambda s: print(s, file=sys.stderr))
     if args.report:
         write_text_atomic(args.report, json.dumps(rep, indent=1) + "\n")
     print(format_gaps(rep))
@@ -257,10 +257,11 @@ def _lazy(module: str, func: str):
 
 # ---------------------------------------------------------------- arguments
 
-def _solve_args(p: argparse.ArgumentParser, output: bool = True) -> None:
+def _solve_args(p: argparse.ArgumentParser, layout: bool = True) -> None:
     p.add_argument("--model", help="solver model file (default: the shipped models/body/solver.pt)")
-    p.add_argument("--layout", help="marker layout JSON with the model's markers, any order, matched by name "
-                                    "(its offsets are the starting configuration; default: the model's)")
+    if layout:
+        p.add_argument("--layout", help="marker layout JSON with the model's markers, any order, matched by name "
+                                        "(its offsets are the starting configuration; default: the model's)")
     p.add_argument("--up", choices=["x", "y", "z"], help="up axis of the take (default: from the file type)")
     p.add_argument("--config", help="solve settings, TOML (fields of perfcap.body.solve.SolveConfig; default: "
                                     "the defaults, docs/body.md)")
@@ -333,7 +334,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="corruption and configuration seed")
     p.add_argument("--max-frames", type=int, help="solve only the first N frames of each take")
     p.add_argument("--proportions", action="store_true", help="also sample actor proportions per take")
-    _solve_args(p)
+    p.add_argument("--layout", help="marker layout JSON for the baseline (the neural solver uses its model's)")
+    _solve_args(p, layout=False)
     p.add_argument("--report", help="write the JSON report here")
     p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
     p.set_defaults(func=cmd_evaluate)

@@ -52,7 +52,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    bvh, layout, g_pos, clean, x, occ, z = synthesize(DEMO_TAKE, None, args.noise, args.seed, None)
+    bvh, layout, g_pos, clean, x, occ, _ = synthesize(DEMO_TAKE, None, args.noise, args.seed, None)
     missing = occ.copy()
     take = MarkerTake(names=list(layout.names), positions=np.where(missing[..., None], 0.0, x),
                       missing=missing, rate_hz=bvh.fps)
@@ -65,12 +65,13 @@ def run_demo(args: argparse.Namespace) -> int:
     if not model.exists():
         raise PerfcapError(f"{model}: no solver model to solve the demo with")
     solver = load_solver(model)
-    # The demo's markers are synthetic, so their configuration is known; a user's take has none and
-    # 'perfcap body solve' finds it.
-    sol = solve(solver, x, missing, bvh.fps, config=z, out=out / "solved.bvh").solution
+    # Solved as 'perfcap body solve' solves a user's take: from the markers alone, the marker
+    # configuration found on the take (the demo knows the true one, ``z``; a user does not).
+    sol = solve(solver, x, missing, bvh.fps, out=out / "solved.bvh").solution
     err_mm = np.linalg.norm(sol.global_pos - g_pos, axis=-1)[:, solver.joints] * 10
     render_preview(sol.skeleton, sol.global_pos, clean, x, occ, layout.names, out / "solved.mp4", fps=bvh.fps,
                    title="solved skeleton over the corrupted markers")
-    print(f"wrote {out / 'solved.bvh'} and {out / 'solved.mp4'}: joint position error "
-          f"mean {err_mm.mean():.1f} mm, p99 {np.percentile(err_mm, 99):.1f} mm")
+    print(f"wrote {out / 'solved.bvh'} and {out / 'solved.mp4'}: joint position error against the take "
+          f"mean {err_mm.mean():.1f} mm, p99 {np.percentile(err_mm, 99):.1f} mm (markers only, the marker "
+          "configuration found by the solve, as for a user's take)")
     return 0
