@@ -21,5 +21,12 @@ for f in scripts/setup.d/*.sh; do [ -f "$f" ] && bash "$f"; done
 PIP=".venv/bin/pip"
 # torch first, pinned: the CPU build that lies on this disk (an open range would pull a CUDA build).
 .venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
-$PIP install -q -e ".[dev,ray]"
+# perfcap itself, editable, with its extras: skipped when this pyproject.toml was already installed (a stamp
+# of its hash inside .venv), so the two commands of the README can run setup every time at no cost.
+STAMP=.venv/.perfcap-installed
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ "$(cat "$STAMP" 2>/dev/null)" != "$want" ] || ! .venv/bin/python -c "import perfcap" 2>/dev/null; then
+  $PIP install -q -e ".[dev,ray]"
+  echo "$want" > "$STAMP"
+fi
 echo "perfcap is set up: activate with 'source .venv/bin/activate' or run .venv/bin/perfcap"
