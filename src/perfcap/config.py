@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from perfcap.errors import PerfcapError
+from perfcap.errors import no_such
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -24,9 +24,8 @@ def shared_path(*parts: str, must_exist: bool = True) -> Path:
     """A path under the shared folder; a clear error when it is missing."""
     p = shared_dir().joinpath(*parts)
     if must_exist and not p.exists():
-        raise PerfcapError(
-            f"shared data not found: {p} (set PERFCAP_SHARED to the folder holding data/, default ../shared)"
-        )
+        raise no_such(p, "file or folder", "shared data: set PERFCAP_SHARED to the folder holding data/, "
+                                           "default ../shared")
     return p
 
 

@@ -153,3 +153,57 @@ def test_up_axis_mappings_are_rotations(up):
     assert np.allclose(m @ m.T, np.eye(3)) and np.isclose(np.linalg.det(m), 1.0)
     assert np.allclose(m["xyz".index(up)], [0, 1, 0])  # the file's up axis becomes +Y
     np.testing.assert_allclose(from_y_up(to_y_up(e * 3.0, up), up), e * 3.0)
+
+
+def _own_layout(take):
+    """A stand-in layout of a take's own labels (what matching needs: names and their count)."""
+    import types
+
+    names = list(dict.fromkeys(strip_prefix(n).upper() for n in take.names if strip_prefix(n)))
+    return types.SimpleNamespace(names=names, num_markers=len(names))
+
+
+def test_streamed_c3d_reads_what_the_whole_file_reader_reads():
+    """C3dFrames (what `body solve` streams an hours-long take from) against ezc3d / c3d through
+    read_c3d, on every real capture and sample-suite file with labels: Intel and MIPS, float and integer."""
+    from perfcap.body.c3d import C3dFrames, read_c3d, take_frames
+
+    files = sorted(shared_path("data", "mocap").rglob("*.c3d"))
+    streamed = 0
+    for f in files:
+        try:
+            ref = read_c3d(f)
+        except PerfcapError:
+            continue  # refused by both: the fuzz suite's table
+        lay = _own_layout(ref)
+        if not lay.names:
+            continue
+        frames = C3dFrames.open(f, lay)
+        if frames is None:  # DEC floats: only the libraries read them, so the file is read whole
+            assert "dec" in f.name.lower() or f.name.lower().startswith("eb015v"), f
+            assert type(take_frames(f, lay)[0]).__name__ == "TakeFrames"
+            continue
+        rp, rm = map_to_layout(ref, lay)
+        p, m = frames.read(0, len(frames))
+        assert frames.rate_hz == pytest.approx(ref.rate_hz) and np.array_equal(m, rm), f
+        np.testing.assert_allclose(p, rp, atol=1e-3, err_msg=str(f))
+        a, b = len(frames) // 3, len(frames) // 3 + 7
+        assert np.array_equal(frames.read(a, b)[0], p[a:b])
+        streamed += 1
+    assert streamed >= 20
+
+
+def test_solving_a_streamed_c3d_equals_solving_it_whole(tmp_path):
+    from perfcap.body.c3d import take_frames
+    from perfcap.body.solve import SolveConfig, load_solver, solve
+
+    s = load_solver()
+    path = shared_path("data", "mocap", "real", "85_02.c3d")
+    cfg = SolveConfig(precision="fp32")
+    frames, rate = take_frames(path, s.layout)
+    whole, _ = take_frames(path, s.layout, whole=True)
+    assert type(frames).__name__ == "C3dFrames"
+    a = solve(s, frames, None, rate, cfg, out=tmp_path / "a.bvh", keep=False)
+    b = solve(s, *whole.read(0, len(whole)), rate, cfg, out=tmp_path / "b.bvh")
+    assert (tmp_path / "a.bvh").read_text() == (tmp_path / "b.bvh").read_text()
+    assert a.summary()["marker_error_mm"] == b.summary()["marker_error_mm"]

@@ -114,7 +114,7 @@ def test_solve_batch_skips_done_takes_and_reports_a_broken_one(cmu, tmp_path, ca
     broken = tmp_path / "broken.c3d"
     broken.write_bytes(cmu[0].read_bytes()[:40])
     out = tmp_path / "day"
-    args = ["body", "solve-batch", str(cmu[0]), str(broken), str(cmu[1]), "--out", str(out), "--no-refine"]
+    args = ["body", "solve-batch", str(cmu[0]), str(broken), str(cmu[1]), "-o", str(out), "--no-refine"]
     assert main(args) == 1  # one take failed
     summary = json.loads((out / "summary.json").read_text())
     assert [s["status"] for s in summary] == ["solved", "failed", "solved"]

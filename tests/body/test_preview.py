@@ -112,7 +112,7 @@ def test_never_overwrites_an_input(arrays, take, tmp_path):
 
 def test_bad_arguments(arrays, tmp_path):
     skel, g, clean, corr, occ, names = arrays
-    with pytest.raises(PerfcapError, match=r"\.mp4 or \.gif"):
+    with pytest.raises(PerfcapError, match=r"unknown output suffix .\.avi. \(known: \.mp4, \.gif\)"):
         render_preview(skel, g, None, None, None, None, tmp_path / "p.avi", 30.0)
     with pytest.raises(PerfcapError, match="global_pos"):
         render_preview(skel, g[:, :5], None, None, None, None, tmp_path / "p.gif", 30.0)

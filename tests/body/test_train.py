@@ -28,7 +28,7 @@ def test_training_learns_and_logs(small_db_path, tmp_path):
     assert losses[-1] < 0.7 * losses[0]
     assert (tmp_path / "run" / "checkpoint.pt").exists()
     out = export_model(tmp_path / "run" / "checkpoint.pt", tmp_path / "model.pt")
-    ck = torch.load(out, weights_only=False)
+    ck = torch.load(out, weights_only=True)
     assert ck["model"]["inp.weight"].dtype == torch.float16
     assert ck["step"] == 120
 
@@ -38,10 +38,10 @@ def test_resume_after_kill_matches_uninterrupted(small_db_path, tmp_path):
     train(straight, progress=False)
     killed = _cfg(small_db_path, tmp_path / "b")
     train(killed, progress=False, stop_after=25)  # killed at step 25: the step-20 checkpoint survives
-    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["step"] == 20
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 20
     train(killed, progress=False)  # resumes at 20, loses at most checkpoint_every steps
-    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model"]
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0)
 
@@ -59,7 +59,7 @@ def test_ddp_two_processes_gloo(small_db_path, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     metrics = json.loads(r.stdout.strip().splitlines()[-1])
     assert metrics["step"] == 12
-    assert torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=False)["step"] == 12
+    assert torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)["step"] == 12
 
 
 def test_bad_config_is_a_clear_error(tmp_path):
@@ -79,8 +79,8 @@ def test_fine_tuning_starts_from_the_given_weights(small_db_path, tmp_path):
     tuned = _cfg(small_db_path, tmp_path / "b", steps=1, lr=0.0, lr_min=0.0, init=str(tmp_path / "a" / "checkpoint.pt"),
                  config_input_noise=0.5)
     train(tuned, progress=False)
-    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model"]
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0)  # lr 0: still the start's weights
     with pytest.raises(PerfcapError, match="another shape"):

@@ -47,7 +47,7 @@ def test_tracks_test_split_frames(tracker, labels, franck):
 def test_track_cli_writes_csv_json_overlay(tmp_path, franck):
     out = tmp_path / "lm.csv"
     ov = tmp_path / "ov.mp4"
-    rc = main(["face", "track", str(franck), "-o", str(out), "--start", "4400", "--stop", "4424",
+    rc = main(["face", "track", str(franck), "-o", str(out), "--start", "4400", "--max-frames", "24",
                "--overlay", str(ov), "--quiet"])
     assert rc == 0
     lab = load_labels(out)
@@ -78,7 +78,7 @@ def test_bad_inputs_exit_nonzero(tmp_path, franck):
     assert main(["face", "track", str(franck), "-o", str(franck)]) == 2  # refuses to write over the input
     lab = tmp_path / "l.csv"
     lab.write_text("frame,x0,y0\n0,10,10\n9000,11,11\n")
-    assert main(["face", "train", str(franck), "--labels", str(lab), "--out", str(tmp_path / "r")]) == 2
+    assert main(["face", "train", str(franck), "--labels", str(lab), "-o", str(tmp_path / "r")]) == 2
     assert main(["face", "track", str(franck), "-o", str(tmp_path / "y.csv"), "--model", str(lab)]) == 2
 
 

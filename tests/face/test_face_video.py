@@ -32,7 +32,7 @@ def test_gray_and_step(franck):
 
 
 def test_bad_files(tmp_path, franck):
-    with pytest.raises(PerfcapError, match="not found"):
+    with pytest.raises(PerfcapError, match="missing.mp4: no such file"):
         video_info(tmp_path / "missing.mp4")
     bad = tmp_path / "corrupt.mp4"
     bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 40)

@@ -115,7 +115,7 @@ def test_cli_report_keys_and_check(tmp_path, capsys):
     cache = _tiny_cache(tmp_path / "cache")
     out = tmp_path / "r.json"
     args = ["speech", "evaluate", "--data", str(cache), "--split", "val", "--no-real",
-            "--max-align-per-voice", "1", "-o", str(out)]
+            "--max-align-per-voice", "1", "--report", str(out)]
     assert main(args) == 0
     rep = json.loads(out.read_text())
     assert rep["split"] == "val" and rep["closure_fraction"] == E.CLOSURE_FRACTION

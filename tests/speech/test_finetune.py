@@ -81,7 +81,7 @@ def test_find_lines_and_split(lines_dir):
 
 def test_finetune_cli_end_to_end(tmp_path, lines_dir, capsys, monkeypatch):
     out = tmp_path / "runs" / "mine"
-    args = ["speech", "finetune", "--lines", str(lines_dir), "--out", str(out), "--steps", "4", "--batch", "4"]
+    args = ["speech", "finetune", "--lines", str(lines_dir), "-o", str(out), "--steps", "4", "--batch", "4"]
     assert main(args) == 0
     err = capsys.readouterr().err
     warned = {ln.split(": ")[2] for ln in err.splitlines() if ln.startswith("perfcap: warning: ")}
@@ -120,6 +120,6 @@ def test_finetune_cli_end_to_end(tmp_path, lines_dir, capsys, monkeypatch):
 def test_finetune_no_usable_line(tmp_path, fsdd_rows):
     root, _ = fsdd_rows
     (tmp_path / "a.wav").write_bytes((root / FSDD[0]).read_bytes())
-    assert main(["speech", "finetune", "--lines", str(tmp_path), "--out", str(tmp_path / "run")]) == 2
-    assert main(["speech", "finetune", "--lines", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
-    assert main(["speech", "finetune", "--lines", str(tmp_path), "--out", str(tmp_path / "r2"), "--resume"]) == 2
+    assert main(["speech", "finetune", "--lines", str(tmp_path), "-o", str(tmp_path / "run")]) == 2
+    assert main(["speech", "finetune", "--lines", str(tmp_path / "nope"), "-o", str(tmp_path / "r")]) == 2
+    assert main(["speech", "finetune", "--lines", str(tmp_path), "-o", str(tmp_path / "r2"), "--resume"]) == 2

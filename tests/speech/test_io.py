@@ -59,7 +59,7 @@ def test_bad_audio_gives_clear_errors(tmp_path, wav_line, capsys):
     data = wav_line.read_bytes()
     (tmp_path / "cut.wav").write_bytes(data[: len(data) // 3])
     for name, msg in (("empty.wav", "empty"), ("text.wav", "not a readable audio"), ("cut.wav", "truncated"),
-                      ("missing.wav", "not found")):
+                      ("missing.wav", "no such file")):
         with pytest.raises(PerfcapError, match=msg):
             audio.load(tmp_path / name)
         assert main(["speech", "animate", str(tmp_path / name), "-o", str(tmp_path / "o.json")]) == 2

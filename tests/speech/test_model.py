@@ -29,6 +29,28 @@ def test_chunked_prediction_equals_whole():
         assert np.abs(whole - chunked).max() < 1e-4, norm
 
 
+def test_streamed_file_equals_whole_array(tmp_path, wav_line):
+    """A file read block by block (bounded memory) gives the curves of the whole array, frame for frame,
+    across chunk edges of the features (60 s) and the U-Net (6000 frames)."""
+    import soundfile as sf
+
+    x = audio.load(wav_line)
+    long = np.concatenate([x, np.zeros(8000, np.float32)] * int(np.ceil(130 * 16000 / (len(x) + 8000))))
+    p = tmp_path / "long.wav"
+    sf.write(p, long, 16000, subtype="FLOAT")
+    blocks = list(audio.stream(p))
+    assert len(blocks) > 1 and np.array_equal(np.concatenate(blocks), long)
+    m = infer.get_model()
+    ref = infer.predict(infer.features_streamed(long), m)
+    secs = []
+    got, energy = infer.predict_stream(audio.stream(p), m, progress=secs.append)
+    assert got.shape == ref.shape and np.abs(got - ref).max() < 1e-5
+    assert abs(sum(secs) - len(long) / 16000) < 1e-9
+    assert np.array_equal(infer._db_of(energy, len(ref)), infer.frame_db(long, len(ref)))
+    a, b = infer.animate(audio.stream(p), m), infer.animate(long, m)
+    assert np.abs(a.values - b.values).max() < 1e-5
+
+
 def test_cmvn_removes_a_microphone_colouring():
     # a fixed filter on the audio is a constant added to the cepstra: the normalised features barely move
     from scipy.signal import lfilter

@@ -113,21 +113,9 @@ def pose_to_channels(bvh_like: Bvh, local_rot: np.ndarray, local_pos: np.ndarray
 # ---------------------------------------------------------------- reading
 
 def _open_text(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise PerfcapError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise PerfcapError(f"{path}: is a folder, not a BVH file") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as e:
-            raise PerfcapError(f"{path}: truncated or corrupt gzip data ({e})") from None
-    try:
-        return raw.decode("ascii")
-    except UnicodeDecodeError:
-        return raw.decode("latin-1")
+    from perfcap.anim.io import read_text
+
+    return read_text(path, "a BVH file")
 
 
 def read_bvh(path: str | os.PathLike) -> Bvh:
@@ -176,6 +164,8 @@ def read_bvh(path: str | os.PathLike) -> Bvh:
         if t in ("ROOT", "JOINT"):
             if i + 1 >= len(tokens):
                 raise err(f"{t} without a name")
+            if in_end:  # an end site has no children; its -2 on the stack is no parent
+                raise err(f"{t} inside an End Site")
             names.append(tokens[i + 1])
             parents.append(stack[-1] if stack else -1)
             if t == "JOINT" and not stack:
@@ -187,7 +177,7 @@ def read_bvh(path: str | os.PathLike) -> Bvh:
         elif t == "End":
             if i + 1 >= len(tokens) or tokens[i + 1] != "Site":
                 raise err("expected 'End Site'")
-            if not stack:
+            if not stack or in_end:
                 raise err("End Site outside any joint")
             pending = -2
             i += 2

@@ -49,17 +49,18 @@ class Actor:
 def calibrate_actor(solver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, cfg=None,
                     source: str = "") -> Actor:
     """Calibrate an actor on one take: ``positions [F, M, 3]`` cm in the model layout's order,
-    ``missing [F, M]`` (module docstring). ``cfg``: a :class:`perfcap.body.solve.SolveConfig`; the plan
+    ``missing [F, M]`` (module docstring), or a :class:`perfcap.body.c3d.TakeFrames` and ``None``.
+    ``cfg``: a :class:`perfcap.body.solve.SolveConfig`; the plan
     sees up to ``4 * cfg.plan_frames`` frames here (one pass, no streaming solve)."""
     from dataclasses import replace
 
     from perfcap.body.solve import SolveConfig, _check_take, plan_take
 
     cfg = cfg or SolveConfig()
-    positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, rate_hz,
+    take = _check_take(solver, positions, missing)
+    plan = plan_take(solver, take, rate_hz,
                      replace(cfg, calibrate=True, plan_frames=4 * cfg.plan_frames, bone_frames=2 * cfg.bone_frames))
-    return Actor(plan.config, plan.skeleton, source, int(positions.shape[0]), float(rate_hz))
+    return Actor(plan.config, plan.skeleton, source, len(take), float(rate_hz))
 
 
 def write_actor(path: str | os.PathLike, actor: Actor, marker_names: list[str], inputs=()) -> Path:
@@ -99,4 +100,9 @@ def read_actor(path: str | os.PathLike, solver) -> Actor:
     j_order = [joints.index(n) for n in skel.names]
     cfg = offsets[m_order] * (layout.weights > 0)[..., None]
     sk = Skeleton(list(skel.names), skel.parents.copy(), bones[j_order], dict(skel.end_sites))
-    return Actor(cfg, sk, str(doc.get("source", "")), int(doc.get("frames", 0) or 0), float(doc.get("rate_hz", 0) or 0))
+    frames, rate = doc.get("frames", 0) or 0, doc.get("rate_hz", 0) or 0
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0 or isinstance(rate, bool) \
+            or not isinstance(rate, (int, float)) or not 0 <= rate < 1e6:
+        raise PerfcapError(f"{p}: frames must be a whole number and rate_hz a frame rate (got {str(frames)[:40]}, "
+                           f"{str(rate)[:40]})")
+    return Actor(cfg, sk, str(doc.get("source", "")), frames, float(rate))

@@ -1,6 +1,6 @@
 """A capture day in one command: every take solved to a folder, resumable, on one machine or a Ray cluster.
 
-``perfcap body solve-batch TAKES... --out DIR [--actor A] [--jobs N] [--ray ADDRESS]``
+``perfcap body solve-batch TAKES... -o DIR [--actor A] [--jobs N] [--ray ADDRESS]``
 
 Each take ``NAME.c3d`` becomes ``DIR/NAME.bvh`` and ``DIR/NAME.json`` (the solve report), both written
 atomically, the report last: a take whose report exists is done and is skipped on the next run, so a
@@ -65,21 +65,20 @@ def _load(model, actor, cfg_dict, layout, threads):
 def solve_one(take: str, out_dir: str, up: str | None = None) -> TakeOutcome:
     """Solve one take with the worker's loaded model (:func:`_load`); any failure becomes an outcome."""
     from perfcap.anim.io import write_text_atomic
-    from perfcap.body.c3d import map_to_layout, read_markers
+    from perfcap.body.c3d import take_frames
     from perfcap.body.solve import solve
 
     bvh, report = outputs_for(take, out_dir)
     t0 = time.perf_counter()
     try:
         s = _WORKER["solver"]
-        mt = read_markers(take, up=up)
-        positions, missing = map_to_layout(mt, s.layout)
-        res = solve(s, positions, missing, mt.rate_hz, _WORKER["cfg"], actor=_WORKER["actor"], out=bvh,
-                    inputs=(take,), keep=False)
+        frames, rate_hz = take_frames(take, s.layout, up)  # a C3D streamed from disk: any length
+        res = solve(s, frames, None, rate_hz, _WORKER["cfg"], actor=_WORKER["actor"], out=bvh, inputs=(take,),
+                    keep=False)
         summary = {"take": str(take), "output": str(bvh), **res.summary()}
         write_text_atomic(report, json.dumps(summary, indent=1) + "\n", inputs=[take])
         return TakeOutcome(str(take), "solved", str(bvh), res.frames, time.perf_counter() - t0,
-                           float(res.marker_error_mm.mean()))
+                           res.marker_error_mm.mean())
     except PerfcapError as e:
         return TakeOutcome(str(take), "failed", "", 0, time.perf_counter() - t0, error=str(e))
     except Exception as e:  # noqa: BLE001 - one broken take must not stop a capture day

@@ -29,7 +29,7 @@ from perfcap.body.frame import REFERENCE_JOINT, TORSO_MARKERS, TorsoReference, b
 from perfcap.body.layout import Layout
 from perfcap.body.synth import (ConfigNoise, ProportionNoise, lbs, lbs_layout, sample_marker_config,
                                 sample_proportions)
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 
 @dataclass
@@ -104,7 +104,7 @@ def load_database(path: str | os.PathLike) -> Database:
         return Database(skel, z["quats"], z["root_pos"], int(meta["root_joint"]), z["take"], meta["take_names"],
                         float(meta["fps"]))
     except FileNotFoundError:
-        raise PerfcapError(f"{p}: no such database cache (make it with 'perfcap body prepare')") from None
+        raise no_such(p, hint="a database cache: make it with 'perfcap body prepare'") from None
     except (KeyError, ValueError, OSError) as e:
         raise PerfcapError(f"{p}: not a perfcap database cache ({e})") from None
 
@@ -128,7 +128,11 @@ def split_groups(db: Database, val_fraction: float = 0.05, test_fraction: float 
     n = len(db.take_names)
     for s, frac in ((1, val_fraction), (2, test_fraction)):
         while frac > 0 and (side == s).sum() < max(1, int(round(n * frac))):
-            side[gid == next(order)] = s
+            g = next(order, None)
+            if g is None:
+                raise PerfcapError(f"{n} takes in {len(groups)} groups of near-duplicates are too few to hold out "
+                                   f"{val_fraction:g} for validation and {test_fraction:g} for test")
+            side[gid == g] = s
     per_frame = side[db.take]
     return {k: np.nonzero(per_frame == s)[0] for s, k in enumerate(("train", "val", "test"))}
 

@@ -68,7 +68,7 @@ from perfcap.body.baseline import root_joint_of, solve_baseline
 from perfcap.body.layout import Layout, read_layout
 from perfcap.body.synth import lbs, sample_marker_config, sample_proportions
 from perfcap.config import REPO_ROOT, shared_path
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 NOISES = C.NOISE_KINDS  # none, paper, jitter, gaps, swaps, all
 SOLVERS = ("neural", "baseline")
@@ -386,7 +386,7 @@ def held_out_take_names(model_path=None, database=None, split: str = "test") -> 
 
         cfg = dict(read_model_file(mp).get("cfg") or {})
     elif model_path:
-        raise PerfcapError(f"{mp}: no such model file")
+        raise no_such(mp)
     db = load_database(_resolve(database or cfg.get("database", "cache/bandai.npz")))
     val_fraction, seed = float(cfg.get("val_fraction", 0.05)), int(cfg.get("seed", 0))
     test_fraction = float(cfg.get("test_fraction", 0.0))

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from perfcap.anim.io import write_text_atomic
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 FORMAT = "perfcap-layout/1"
 DEFAULT_LAYOUT = Path(__file__).resolve().parent.parent / "data" / "layouts" / "cmu41_bandai.json"
@@ -122,32 +122,38 @@ def layout_from_dict(doc: dict, source: str = "<layout>") -> Layout:
     markers = doc.get("markers")
     if not isinstance(joint_names, list) or not isinstance(markers, list) or not markers:
         raise PerfcapError(f"{source}: needs a 'skeleton' list of joint names and a non-empty 'markers' list")
-    k_max = max(len(m.get("skin", [])) for m in markers)
+    if not all(isinstance(j, str) for j in joint_names) or len(set(joint_names)) != len(joint_names):
+        raise PerfcapError(f"{source}: 'skeleton' must list distinct joint names")
+    for i, m in enumerate(markers):
+        if not isinstance(m, dict) or not isinstance(m.get("skin"), list) or not m["skin"] \
+                or not all(isinstance(s, dict) for s in m["skin"]):
+            raise PerfcapError(f"{source}: marker {i}: needs a 'name' and a non-empty 'skin' list of "
+                               "{\"joint\", \"weight\", \"offset\"} entries")
+    k_max = max(len(m["skin"]) for m in markers)
     n = len(markers)
     joints = np.zeros((n, k_max), dtype=np.int64)
     weights = np.zeros((n, k_max))
     offsets = np.zeros((n, k_max, 3))
     names, descs = [], []
     for i, m in enumerate(markers):
-        where = f"{source}: marker {i} ({m.get('name', '?')})"
         name = m.get("name")
+        where = f"{source}: marker {i} ({str(name)[:40] if name is not None else '?'})"
         if not isinstance(name, str) or not name:
             raise PerfcapError(f"{where}: missing 'name'")
         if name in names:
             raise PerfcapError(f"{where}: duplicate marker name")
-        skin = m.get("skin")
-        if not isinstance(skin, list) or not skin:
-            raise PerfcapError(f"{where}: needs a non-empty 'skin' list")
-        for k, s in enumerate(skin):
+        for k, s in enumerate(m["skin"]):
             jn = s.get("joint")
-            if jn not in joint_names:
-                raise PerfcapError(f"{where}: unknown joint {jn!r} (skeleton joints: {', '.join(joint_names)})")
-            try:
-                w = float(s.get("weight", 1.0))
-                off = np.asarray(s.get("offset"), dtype=float)
-            except (TypeError, ValueError):
-                raise PerfcapError(f"{where}: weight must be a number and offset three numbers") from None
-            if off.shape != (3,) or not np.all(np.isfinite(off)) or not np.isfinite(w) or w <= 0:
+            if not isinstance(jn, str) or jn not in joint_names:
+                raise PerfcapError(f"{where}: unknown joint {str(jn)[:40]!r} (skeleton joints: "
+                                   f"{', '.join(joint_names)[:300]})")
+            w, off = s.get("weight", 1.0), s.get("offset")
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not isinstance(off, list) or len(off) != 3 \
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in off):
+                raise PerfcapError(f"{where}: weight must be a number and offset three numbers")
+            off = np.asarray([float(v) if abs(v) < 1e300 else np.inf for v in off])  # a JSON int may be huge
+            w = float(w) if abs(w) < 1e300 else np.inf
+            if not np.all(np.isfinite(off)) or not np.isfinite(w) or w <= 0:
                 raise PerfcapError(f"{where}: weight must be > 0 and offset three finite numbers")
             joints[i, k], weights[i, k], offsets[i, k] = joint_names.index(jn), w, off
         total = weights[i].sum()
@@ -161,13 +167,17 @@ def layout_from_dict(doc: dict, source: str = "<layout>") -> Layout:
 
 def read_layout(path: str | os.PathLike | None = None) -> Layout:
     """Read a layout JSON file; ``None`` reads the default 41-marker CMU/HDM05 set on the Bandai skeleton."""
+    from perfcap.anim.io import read_text
+
     p = Path(path) if path is not None else DEFAULT_LAYOUT
+    if not p.exists():
+        raise no_such(p, hint="a layout file")
     try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise PerfcapError(f"{p}: no such layout file") from None
+        doc = json.loads(read_text(p, "a layout file (JSON)"))
     except json.JSONDecodeError as e:
         raise PerfcapError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
+    except RecursionError:
+        raise PerfcapError(f"{p}: not valid JSON (nested too deeply)") from None
     return layout_from_dict(doc, str(p))
 
 

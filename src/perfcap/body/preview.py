@@ -30,7 +30,7 @@ import numpy as np
 
 from perfcap.anim.io import atomic_path, check_output
 from perfcap.anim.skeleton import Skeleton
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, check_suffix
 
 SUFFIXES = (".mp4", ".gif")
 
@@ -370,9 +370,7 @@ def render_preview(
     it is written atomically and may not be any of ``inputs``. ``fps`` is the playback rate.
     """
     out = check_output(out_path, inputs)
-    suffix = out.suffix.lower()
-    if suffix not in SUFFIXES:
-        raise PerfcapError(f"{out}: preview output must end in .mp4 or .gif")
+    suffix = check_suffix(out, SUFFIXES)
     if not (np.isfinite(fps) and fps > 0):
         raise PerfcapError(f"preview: fps must be positive, got {fps}")
     data = check_preview_inputs(skeleton, global_pos, clean_markers, corrupted_markers, occluded, marker_names)
@@ -409,8 +407,7 @@ def save_preview_frame(
     from PIL import Image
 
     out = check_output(out_png, inputs)
-    if out.suffix.lower() != ".png":
-        raise PerfcapError(f"{out}: a preview still must end in .png")
+    check_suffix(out, (".png",))
     data = check_preview_inputs(skeleton, global_pos, clean_markers, corrupted_markers, occluded, marker_names)
     if not -data.num_frames <= frame < data.num_frames:
         raise PerfcapError(f"preview: frame {frame} out of range (take has {data.num_frames} frames)")

@@ -26,12 +26,13 @@ from perfcap.anim.bvh import Bvh, pose_to_channels
 from perfcap.anim.filters import savgol
 from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body import gaps
+from perfcap.body.c3d import TakeFrames
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
 from perfcap.body.refine import calibrate_bones, refine_pose, twist_restarts
 from perfcap.config import REPO_ROOT
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "body" / "solver.pt"
 
@@ -139,45 +140,64 @@ def frames_of(seconds: float, rate_hz: float, odd: bool = False, minimum: int = 
 def read_model_file(path: str | os.PathLike) -> dict:
     """A body model file's contents, read with ``weights_only=True``: tensors and plain data, nothing
     that runs code. A file holding other objects (an old export, or a crafted one) is refused."""
-    import pickle
+    from perfcap.modelfile import load_checkpoint
 
     p = Path(path)
+    if not p.exists():
+        raise no_such(p)
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise PerfcapError(f"{p}: no such model file") from None
-    except IsADirectoryError:
-        raise PerfcapError(f"{p}: is a folder, not a model file") from None
-    except pickle.UnpicklingError as e:
-        raise PerfcapError(f"{p}: refused: it holds objects other than tensors and plain data, which loading "
-                           f"would run as code ({str(e).splitlines()[0][:200]}); a checkpoint of your own run "
-                           "is re-exported with 'python -m perfcap.body.export CHECKPOINT OUT'") from None
-    except Exception as e:  # noqa: BLE001 - torch.load's errors on a damaged file are of many kinds
-        raise PerfcapError(f"{p}: not a perfcap body model ({type(e).__name__}: {str(e)[:200]})") from None
-    if not isinstance(ck, dict):
-        raise PerfcapError(f"{p}: not a perfcap body model")
-    return ck
+        return load_checkpoint(p, "a perfcap body model")
+    except PerfcapError as e:
+        if "refused:" in str(e):
+            raise PerfcapError(f"{e}; a checkpoint of your own run is re-exported with "
+                               "'python -m perfcap.body.export CHECKPOINT OUT'") from None
+        raise
 
 
 def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
     import json
 
+    from perfcap.modelfile import build_model, config_from
+
     p = Path(path) if path else DEFAULT_MODEL
     ck = read_model_file(p)
+
+    def bad(msg: str) -> PerfcapError:
+        return PerfcapError(f"{p}: not a perfcap body model ({msg})")
+
     try:
-        model = Solver(ModelConfig(**ck["model_cfg"]))
-        model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
+        cfg = config_from(ModelConfig, ck["model_cfg"], p, "a perfcap body model")
         sk = ck["skeleton"]
-        skel = Skeleton(list(sk["names"]), np.asarray(sk["parents"]), np.asarray(sk["offsets"], dtype=np.float64))
+        names = [str(n) for n in sk["names"]]
+        skel = Skeleton(names, np.asarray(sk["parents"], dtype=np.int64), np.asarray(sk["offsets"], dtype=np.float64))
         layout = layout_from_dict(json.loads(ck["layout_json"]), str(p))
         reference = TorsoReference.from_dict(ck["reference"])
         joints = [int(j) for j in ck["solved_joints"]]
         lo, hi = np.asarray(ck["dist_lo"], dtype=np.float64), np.asarray(ck["dist_hi"], dtype=np.float64)
         root = int(sk["root_joint"])
-    except (KeyError, TypeError, RuntimeError, ValueError) as e:
-        raise PerfcapError(f"{p}: not a perfcap body model ({type(e).__name__}: {str(e)[:200]})") from None
-    model.eval()
-    return LoadedSolver(model, layout.for_skeleton(skel.names), skel, root, joints, reference, lo, hi)
+    except (KeyError, TypeError, RuntimeError, ValueError, OverflowError, RecursionError) as e:
+        raise bad(f"{type(e).__name__}: {str(e)[:200]}") from None
+    j, m, k = skel.num_joints, layout.num_markers, layout.joints.shape[1]
+    if skel.offsets.shape != (j, 3) or not np.isfinite(skel.offsets).all() or len(skel.parents) != j:
+        raise bad(f"skeleton offsets of shape {skel.offsets.shape} for {j} joints, or not finite")
+    if not 0 <= root < j or any(not 0 <= q < j for q in joints) or len(set(joints)) != len(joints):
+        raise bad(f"root joint {root} or solved joints outside the skeleton's {j}")
+    if (cfg.num_markers, cfg.num_influences, cfg.num_joints) != (m, k, len(joints)):
+        raise bad(f"network for {cfg.num_markers} markers x {cfg.num_influences} influences and {cfg.num_joints} "
+                  f"joints, the file's layout has {m} x {k} and {len(joints)} solved joints")
+    if lo.shape != (m, m) or hi.shape != (m, m) or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise bad(f"distance ranges of shape {lo.shape} and {hi.shape}, expected ({m}, {m}) finite numbers")
+    t = reference.positions.shape[0] if reference.positions.ndim else -1
+    shapes = [tuple(x.shape) for x in (reference.positions, reference.weights, reference.lo, reference.hi, reference.rigid)]
+    if shapes != [(t, 3), (t,), (t, t), (t, t), (t,)] or not all(
+            torch.isfinite(x).all() for x in (reference.positions, reference.weights, reference.lo, reference.hi)):
+        raise bad(f"torso reference of shapes {shapes}, or not finite")
+    try:
+        layout = layout.for_skeleton(skel.names)
+    except PerfcapError as e:
+        raise bad(str(e)) from None
+    model = build_model(lambda: Solver(cfg), ck.get("model"), p, "a perfcap body model")
+    return LoadedSolver(model, layout, skel, root, joints, reference, lo, hi)
 
 
 # ---------------------------------------------------------------- pipeline pieces
@@ -229,15 +249,37 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     return visible[t] & off
 
 
-def find_inliers(positions: np.ndarray, missing: np.ndarray, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 rate_hz: float = 30.0, cfg: SolveConfig = SolveConfig()) -> torch.Tensor:
-    """The samples of ``frames`` a solve may trust, ``[n, M]`` bool: visible, on their own track in time
-    (:func:`temporal_outliers`, judged with the whole take around them) and within the pairwise
-    distance ranges ``lo``, ``hi`` (:func:`remove_outliers`). ``positions [F, M, 3]``, ``missing [F, M]``."""
+def _runs(frames: np.ndarray) -> list[tuple[int, int]]:
+    """Sorted unique frame indices as ``(start, stop)`` runs of consecutive frames."""
+    cut = np.flatnonzero(np.diff(frames) != 1) + 1
+    return [(int(r[0]), int(r[-1]) + 1) for r in np.split(frames, cut) if len(r)]
+
+
+def gather(take: TakeFrames, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``[n, M, 3]`` and ``missing [n, M]`` of sorted unique ``frames``."""
+    parts = [take.read(a, b) for a, b in _runs(frames)]
+    return np.concatenate([p for p, _ in parts]), np.concatenate([m for _, m in parts])
+
+
+def find_inliers(take: TakeFrames, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray, rate_hz: float = 30.0,
+                 cfg: SolveConfig = SolveConfig()) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """The samples of sorted unique ``frames`` a solve may trust, ``[n, M]`` bool: visible, on their own
+    track in time (:func:`temporal_outliers`, judged with the take around them: each run of consecutive
+    frames is read with the test's reach on both sides) and within the pairwise distance ranges ``lo``,
+    ``hi`` (:func:`remove_outliers`). Also returns the frames' positions ``[n, M, 3]`` and ``missing``."""
     step = frames_of(cfg.temporal_radius_s / 3, rate_hz)
-    vis = torch.as_tensor(~missing[frames] & ~temporal_outliers(positions, ~missing, frames, radius=3,
-                                                                threshold_cm=cfg.temporal_threshold_cm, step=step))
-    return remove_outliers(torch.as_tensor(positions[frames], dtype=torch.float32), vis, lo, hi, cfg.distance_margin)
+    reach, f = 3 * step, len(take)
+    xs, ms, outs = [], [], []
+    for a, b in _runs(np.asarray(frames)):
+        w0, w1 = max(0, a - reach), min(f, b + reach)  # the window's ends are the take's where it reaches them
+        p, m = take.read(w0, w1)
+        t = np.arange(a - w0, b - w0)
+        outs.append(temporal_outliers(p, ~m, t, radius=3, threshold_cm=cfg.temporal_threshold_cm, step=step))
+        xs.append(p[t])
+        ms.append(m[t])
+    x, miss = np.concatenate(xs), np.concatenate(ms)
+    vis = torch.as_tensor(~miss & ~np.concatenate(outs))
+    return remove_outliers(torch.as_tensor(x, dtype=torch.float32), vis, lo, hi, cfg.distance_margin), x, miss
 
 
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -443,8 +485,8 @@ def _refine_kw(cfg: SolveConfig, rate_hz: float) -> dict:
             "ref_frames": frames_of(cfg.refine_ref_s, fit_hz)}
 
 
-def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
-              cfg: SolveConfig = SolveConfig(), config: np.ndarray | None = None, actor=None) -> TakePlan:
+def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: SolveConfig = SolveConfig(),
+              config: np.ndarray | None = None, actor=None) -> TakePlan:
     """Actor scale, marker configuration and bone lengths, from up to ``cfg.plan_frames`` frames spread
     over the take, so a long take needs one pass of this and one streaming pass.
 
@@ -454,13 +496,17 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     ``cfg.measure_bones`` and ``cfg.refine`` the limbs measured from the markers after one marker fit
     on up to ``cfg.bone_frames`` of those frames (:func:`perfcap.body.refine.calibrate_bones`; one
     round: a second, from the same network start, measured no better)."""
-    f = positions.shape[0]
+    f = len(take)
     bf16 = cfg.bf16()
     idx = np.unique(np.linspace(0, f - 1, min(f, cfg.plan_frames)).astype(np.int64))
-    x = torch.as_tensor(positions[idx], dtype=torch.float32)
+    x_idx, miss_idx = gather(take, idx)
+    vis_count = (~miss_idx).sum(1)
+    if vis_count.max() < 4:
+        raise PerfcapError(f"too few markers to solve: at most {vis_count.max()} visible in any frame")
+    x = torch.as_tensor(x_idx, dtype=torch.float32)
     torso = solver.layout.indices(list(TORSO_MARKERS))
-    lo, hi = take_distance_ranges(positions[idx], missing[idx], solver.dist_lo, solver.dist_hi)
-    inl = find_inliers(positions, missing, idx, lo, hi, rate_hz, cfg)
+    lo, hi = take_distance_ranges(x_idx, miss_idx, solver.dist_lo, solver.dist_hi)
+    inl = find_inliers(take, idx, lo, hi, rate_hz, cfg)[0]
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
     if actor is not None:
         return TakePlan(reference, actor.config.copy(), actor.skeleton, lo, hi)
@@ -468,7 +514,7 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
     cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
     g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
     for _ in range(cfg.calibrate_rounds if calibrate else 0):
-        cfg_z = calibrate_config(solver.layout, g_rot, g_pos, positions[idx], inl.numpy(), cfg.calibrate_shrink,
+        cfg_z = calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
                                  cfg.calibrate_max_cm)
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
     skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
@@ -477,7 +523,7 @@ def plan_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, 
         # eight lengths need far fewer frames than the plan's sample.
         b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.bone_frames)).astype(np.int64))
         local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
-        x_b, inl_b = positions[idx[b]], inl.numpy()[b]
+        x_b, inl_b = x_idx[b], inl.numpy()[b]
         kw = {**_refine_kw(cfg, rate_hz), "step": 1, "smooth_frames": 1, "ref_frames": 1}
         fit = refine_pose(skel, solver.layout, cfg_z, local, root_pos, x_b, inl_b, solver.root_joint, **kw)
         skel = calibrate_bones(skel, solver.layout, cfg_z, *fit, x_b, inl_b, solver.root_joint)
@@ -492,9 +538,11 @@ class SolvedChunk:
     global_rot: np.ndarray  # [n, J, 3, 3]
     global_pos: np.ndarray  # [n, J, 3] cm
     inliers: np.ndarray  # [n, M] bool
+    positions: np.ndarray  # [n, M, 3] cm, the observed markers of these frames
+    missing: np.ndarray  # [n, M] bool
 
 
-def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float, plan: TakePlan,
+def solve_chunks(solver: LoadedSolver, take: TakeFrames, rate_hz: float, plan: TakePlan,
                  cfg: SolveConfig = SolveConfig(), progress: bool = False):
     """Yield :class:`SolvedChunk` over the take. Each chunk is solved with a filter window of context on
     both sides so the Savitzky-Golay filter sees no seams; memory stays bounded for any take length.
@@ -506,7 +554,7 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
     a hand has lost its markers for a frame they are all the fit has), and forearm twist restarts."""
     from tqdm import tqdm
 
-    f = positions.shape[0]
+    f = len(take)
     bf16 = cfg.bf16()
     window = max(5, int(round(cfg.smooth_s * rate_hz)) | 1)
     max_gap = frames_of(cfg.max_gap_s, rate_hz, minimum=0)
@@ -519,8 +567,8 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
     for s in range(0, f, cfg.chunk_frames):
         e = min(f, s + cfg.chunk_frames)
         lo, hi = max(0, s - pad), min(f, e + pad)
-        inl = find_inliers(positions, missing, np.arange(lo, hi), plan.dist_lo, plan.dist_hi, rate_hz, cfg)
-        x_filled, filled = gaps.fill(positions[lo:hi], inl.numpy(), cfg.gap_fill, max_gap)
+        inl, x, miss = find_inliers(take, np.arange(lo, hi), plan.dist_lo, plan.dist_hi, rate_hz, cfg)
+        x_filled, filled = gaps.fill(x, inl.numpy(), cfg.gap_fill, max_gap)
         g_rot, g_pos = _raw_solve(solver, torch.as_tensor(x_filled, dtype=torch.float32),
                                   inl | torch.as_tensor(filled), plan.reference, plan.config, bf16,
                                   max_gap=frame_gap, batch=cfg.network_batch)
@@ -537,23 +585,53 @@ def solve_chunks(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarra
             gr, gp = fk(local, local_positions(plan.skeleton.offsets, root_pos, solver.root_joint),
                         plan.skeleton.parents)
         bar.update(e - s)
-        yield SolvedChunk(s, local, root_pos, gr, gp, inl[keep].numpy())
+        yield SolvedChunk(s, local, root_pos, gr, gp, inl[keep].numpy(), x[keep], miss[keep])
     bar.close()
 
 
-def _check_take(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    positions = np.asarray(positions)
-    f, m = positions.shape[:2]
+def clean_markers(positions: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Non-finite samples made missing, missing ones 0: ``[n, M, 3]`` float32 cm, ``[n, M]`` bool."""
+    missing = np.asarray(missing, dtype=bool) | ~np.isfinite(positions).all(-1)
+    return np.where(missing[..., None], 0.0, positions).astype(np.float32), missing
+
+
+def _check_take(solver: LoadedSolver, positions: np.ndarray | TakeFrames,
+                missing: np.ndarray | None = None) -> TakeFrames:
+    """The take as :class:`TakeFrames` (arrays ``[F, M, 3]`` cm and ``[F, M]``, or frames read on demand),
+    checked against the model's layout."""
+    take = positions if isinstance(positions, TakeFrames) else TakeFrames(*clean_markers(np.asarray(positions), missing))
+    m = take.read(0, 1)[1].shape[1]
     if m != solver.layout.num_markers:
         raise PerfcapError(f"take has {m} markers, the model's layout has {solver.layout.num_markers}")
-    if f == 0:
+    if len(take) == 0:
         raise PerfcapError("take has no frames")
-    missing = np.asarray(missing, dtype=bool) | ~np.isfinite(positions).all(-1)
-    positions = np.where(missing[..., None], 0.0, positions).astype(np.float32)
-    vis_count = (~missing).sum(1)
-    if vis_count.max() < 4:
-        raise PerfcapError(f"too few markers to solve: at most {vis_count.max()} visible in any frame")
-    return positions, missing
+    return take
+
+
+class ErrorStats:
+    """Mean and percentiles of marker errors (mm), gathered chunk by chunk in fixed memory: a histogram of
+    0.01 mm bins up to 2 m (larger errors count in the last bin), so percentiles are exact to 0.01 mm."""
+
+    BIN_MM, BINS = 0.01, 200_000
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, np.int64)
+        self.sum_mm, self.n = 0.0, 0
+
+    def add(self, errors_mm: np.ndarray) -> None:
+        e = np.asarray(errors_mm, np.float64).ravel()
+        self.counts += np.bincount(np.minimum(e / self.BIN_MM, self.BINS).astype(np.int64), minlength=self.BINS + 1)
+        self.sum_mm += float(e.sum())
+        self.n += len(e)
+
+    def mean(self) -> float:
+        return self.sum_mm / self.n if self.n else float("nan")
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return float("nan")
+        k = int(np.searchsorted(np.cumsum(self.counts), q / 100 * self.n))
+        return (min(k, self.BINS) + 0.5) * self.BIN_MM
 
 
 def bvh_layout(skel: Skeleton, root_joint: int) -> list[list[str]]:
@@ -582,7 +660,7 @@ class SolveResult:
 
     frames: int
     used: float  # fraction of marker samples the solve kept (visible and not outliers)
-    marker_error_mm: np.ndarray  # [n] reconstruction error of the observed samples
+    marker_error_mm: ErrorStats  # reconstruction error of the observed samples
     plan: TakePlan  # the configuration and skeleton the take was solved with
     cfg: SolveConfig
     solution: Solution | None  # None unless kept
@@ -596,8 +674,8 @@ class SolveResult:
 
         e = self.marker_error_mm
         return {"frames": self.frames, "used_fraction": self.used,
-                "marker_error_mm": {"mean": float(e.mean()), "median": float(np.median(e)),
-                                    "p90": float(np.percentile(e, 90)), "p99": float(np.percentile(e, 99))},
+                "marker_error_mm": {"mean": e.mean(), "median": e.percentile(50), "p90": e.percentile(90),
+                                    "p99": e.percentile(99)},
                 "precision": precision_name(self.cfg.bf16()), "solve_config": self.cfg.to_dict()}
 
 
@@ -624,14 +702,16 @@ class _BvhStream:
         self.fh.write("\n".join(fmt % tuple(row) for row in part.motion) + "\n")
 
 
-def solve(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate_hz: float,
+def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.ndarray | None, rate_hz: float,
           cfg: SolveConfig | None = None, config: np.ndarray | None = None, actor=None,
           out: str | os.PathLike | None = None, inputs: tuple = (), keep: bool = True,
           progress: bool = False) -> SolveResult:
     """Solve a take: the one entry point of ``perfcap body solve``, ``solve-batch``, ``evaluate`` and the
     benchmarks.
 
-    ``positions [F, M, 3]`` cm, Y up, in the model layout's marker order; ``missing [F, M]`` bool.
+    ``positions [F, M, 3]`` cm, Y up, in the model layout's marker order; ``missing [F, M]`` bool; or
+    ``positions`` a :class:`TakeFrames` read on demand and ``missing`` ``None`` (an hours-long file in
+    bounded memory with ``keep=False``: the marker errors are kept as a histogram, :class:`ErrorStats`).
     ``config [M, K, 3]``: known marker offsets (evaluation's ``--known-config``; users have none);
     ``actor``: a calibrated actor (:mod:`perfcap.body.actor`); neither: the offsets are found on the take
     (``cfg.calibrate``). ``out``: also write the BVH there, chunk by chunk and atomically (``.bvh.gz``
@@ -641,10 +721,10 @@ def solve(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate
     from perfcap.anim.io import atomic_path
 
     cfg = cfg or SolveConfig()
-    positions, missing = _check_take(solver, positions, missing)
-    plan = plan_take(solver, positions, missing, rate_hz, cfg, config, actor)
-    f = positions.shape[0]
-    used, errs, chunks = 0, [], []
+    take = _check_take(solver, positions, missing)
+    plan = plan_take(solver, take, rate_hz, cfg, config, actor)
+    f = len(take)
+    used, errs, chunks = 0, ErrorStats(), []
     with contextlib.ExitStack() as stack:
         writer = None
         if out is not None:
@@ -652,13 +732,11 @@ def solve(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate
             tmp = stack.enter_context(atomic_path(out, inputs))
             fh = stack.enter_context(gzip.open(tmp, "wt", compresslevel=6) if out.suffix == ".gz" else open(tmp, "w"))
             writer = _BvhStream(fh, plan.skeleton, solver.root_joint, f, rate_hz)
-        for c in solve_chunks(solver, positions, missing, rate_hz, plan, cfg, progress=progress):
+        for c in solve_chunks(solver, take, rate_hz, plan, cfg, progress=progress):
             if writer:
                 writer.write(c)
             used += int(c.inliers.sum())
-            sl = slice(c.start, c.start + len(c.root_pos))
-            errs.append(marker_errors(solver.layout, plan.config, c.global_rot, c.global_pos, positions[sl],
-                                      missing[sl]))
+            errs.add(marker_errors(solver.layout, plan.config, c.global_rot, c.global_pos, c.positions, c.missing))
             if keep:
                 chunks.append(c)
     sol = None
@@ -666,4 +744,4 @@ def solve(solver: LoadedSolver, positions: np.ndarray, missing: np.ndarray, rate
         cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
         sol = Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
                        rate_hz, cat("inliers"))
-    return SolveResult(f, used / positions[..., 0].size, np.concatenate(errs), plan, cfg, sol)
+    return SolveResult(f, used / (f * solver.layout.num_markers), errs, plan, cfg, sol)

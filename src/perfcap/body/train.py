@@ -31,6 +31,7 @@ from perfcap.body.model import ModelConfig, Solver
 from perfcap.body.synth import ConfigNoise, ProportionNoise
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
+from perfcap.modelfile import load_checkpoint, plain
 
 
 @dataclass
@@ -149,27 +150,13 @@ def marker_distance_ranges(stream: Stream, batches: int) -> tuple[np.ndarray, np
 def save_checkpoint(path: Path, model: Solver, opt, step: int, cfg: TrainConfig, extra: dict) -> None:
     with atomic_path(path) as tmp:
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "cfg": asdict(cfg),
-                    "model_cfg": model.config_dict(), **extra}, tmp)
-
-
-def plain(x):
-    """``x`` with every numpy array (and number) made a torch tensor (a Python number): what
-    ``torch.load(weights_only=True)`` reads without unpickling any other object."""
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, dict):
-        return {k: plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [plain(v) for v in x]
-    return x
+                    "model_cfg": model.config_dict(), **plain(extra)}, tmp)  # plain: loads with weights_only
 
 
 def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
     """A shipped model: weights (float16 by default) and everything ``solve`` needs, in one file of
     tensors and plain data only (:func:`plain`), so it loads with ``weights_only=True``."""
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)  # our own checkpoint
+    ck = load_checkpoint(checkpoint, "a perfcap body training checkpoint")
     state = {k: (v.half() if half and v.is_floating_point() and not k.startswith(("x_", "y_")) else v)
              for k, v in ck["model"].items()}
     keep = ("model_cfg", "cfg", "step", "layout_json", "skeleton", "reference", "solved_joints",
@@ -200,6 +187,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     train_frames, val_frames = (split_takes(db, cfg.val_fraction, seed=cfg.seed) if cfg.test_fraction <= 0 else
                                 operator.itemgetter("train", "val")(split_groups(db, cfg.val_fraction,
                                                                                   cfg.test_fraction, cfg.seed)))
+    if len(train_frames) == 0 or len(val_frames) == 0:
+        raise PerfcapError(f"{cfg.database}: {len(db.take_names)} take(s) are too few to train on some and hold "
+                           f"out {cfg.val_fraction:g} of them for validation: prepare a database of more takes")
     stream = make_stream(cfg, db, train_frames, seed=cfg.seed)
     joints = solved_joints(db)
     layout = stream.layout
@@ -212,7 +202,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     model.set_normalization(torch.cat(xs), torch.cat(ys))
     dist_lo, dist_hi = marker_distance_ranges(stream, cfg.norm_batches)
     if cfg.init and not ck_path.exists():
-        start = torch.load(_resolve(cfg.init), map_location="cpu", weights_only=False)
+        start = load_checkpoint(_resolve(cfg.init), "a perfcap body checkpoint or model")
         if start.get("model_cfg") != model.config_dict():
             raise PerfcapError(f"{cfg.init}: a model of another shape ({start.get('model_cfg')}); this config makes "
                                f"{model.config_dict()}")
@@ -220,7 +210,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, amsgrad=cfg.amsgrad)
     step = 0
     if ck_path.exists():
-        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        ck = load_checkpoint(ck_path, "a perfcap body training checkpoint")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step = int(ck["step"])

@@ -8,13 +8,15 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import os
 import sys
 from pathlib import Path
 
-from perfcap.errors import PerfcapError
+from perfcap.cli.common import (JSON, PLOT, VIDEO, add_fp32, add_max_frames, add_output, add_report, add_threads,
+                                check_suffix, commands, positive, require_file, threads)
+from perfcap.errors import PerfcapError, no_such
 
 TAKE_SUFFIXES = (".c3d", ".trc", ".csv", ".npz")
+BVH_SUFFIXES = (".bvh", ".bvh.gz")
 
 
 def _paths(specs: list[str], suffixes: tuple[str, ...], what: str) -> list[str]:
@@ -29,7 +31,7 @@ def _paths(specs: list[str], suffixes: tuple[str, ...], what: str) -> list[str]:
         elif p.exists():
             out.append(s)
         else:
-            raise PerfcapError(f"{s}: no such file or folder")
+            raise no_such(s, "file or folder")
     if not out:
         raise PerfcapError(f"no {what} ({', '.join(suffixes)}) found in {' '.join(specs)}")
     return out
@@ -61,9 +63,14 @@ def _solve_config(args: argparse.Namespace):
 
 
 def _threads(args: argparse.Namespace) -> None:
-    import torch
+    threads(args.threads)
 
-    torch.set_num_threads(max(1, args.threads))
+
+def _inputs(args: argparse.Namespace, *names: str) -> None:
+    """The one missing-file error for each input file given (before any model is loaded)."""
+    for n in names:
+        if getattr(args, n, None):
+            require_file(getattr(args, n))
 
 
 def _loaded(args: argparse.Namespace):
@@ -77,20 +84,13 @@ def _loaded(args: argparse.Namespace):
     return solver
 
 
-def _read_take(args: argparse.Namespace, solver, path: str):
-    from perfcap.body.c3d import map_to_layout, read_markers
-
-    take = read_markers(path, up=args.up)
-    positions, missing = map_to_layout(take, solver.layout)
-    return take, positions, missing
-
-
 # ---------------------------------------------------------------- commands
 
 def cmd_prepare(args: argparse.Namespace) -> int:
     from perfcap.body.data import prepare_database
     from perfcap.config import shared_path
 
+    check_suffix(args.output, (".npz",))
     specs = args.bvh or [str(shared_path("data", "mocap", "bandai-namco"))]
     paths = _bvh_paths(specs)
     out = prepare_database(paths, args.output)
@@ -101,16 +101,21 @@ def cmd_prepare(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from perfcap.body.train import TrainConfig, train
 
+    require_file(args.config)
     train(TrainConfig.load(args.config), progress=not args.no_progress)
     return 0
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from perfcap.anim.io import check_output, write_text_atomic
     from perfcap.body.solve import solve
 
+    _inputs(args, "take", "actor", "model", "layout", "config")
+    check_suffix(args.output, BVH_SUFFIXES)
+    if args.preview:
+        check_suffix(args.preview, VIDEO)
+    if args.report:
+        check_suffix(args.report, JSON)
     check_output(args.output, [args.take])
     for extra in (args.preview, args.report):
         if extra:
@@ -123,11 +128,14 @@ def cmd_solve(args: argparse.Namespace) -> int:
         from perfcap.body.actor import read_actor
 
         actor = read_actor(args.actor, solver)
-    take, positions, missing = _read_take(args, solver, args.take)
-    res = solve(solver, positions, missing, take.rate_hz, cfg, actor=actor, out=args.output, inputs=(args.take,),
+    from perfcap.body.c3d import take_frames
+
+    # without a preview nothing needs the take whole: a C3D is streamed from disk, any length
+    take, rate_hz = take_frames(args.take, solver.layout, args.up, whole=bool(args.preview))
+    res = solve(solver, take, None, rate_hz, cfg, actor=actor, out=args.output, inputs=(args.take,),
                 keep=bool(args.preview), progress=True)
     e = res.summary()["marker_error_mm"]
-    print(f"wrote {args.output}: {res.frames} frames at {take.rate_hz:g} Hz, {res.used * 100:.1f} % of marker "
+    print(f"wrote {args.output}: {res.frames} frames at {rate_hz:g} Hz, {res.used * 100:.1f} % of marker "
           f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
           f"p90 {e['p90']:.1f}")
     if args.report:
@@ -136,10 +144,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.preview:
         from perfcap.body.preview import render_preview
 
-        step = max(1, int(round(take.rate_hz / 30.0)))  # previews play at about 30 fps, in real time
-        obs = np.where(missing[..., None], 0.0, positions)[::step]
-        render_preview(res.skeleton, res.solution.global_pos[::step], None, obs, missing[::step], solver.layout.names,
-                       args.preview, fps=take.rate_hz / step, inputs=[args.take],
+        step = max(1, int(round(rate_hz / 30.0)))  # previews play at about 30 fps, in real time
+        positions, missing = take.read(0, len(take))
+        render_preview(res.skeleton, res.solution.global_pos[::step], None, positions[::step], missing[::step],
+                       solver.layout.names, args.preview, fps=rate_hz / step, inputs=[args.take],
                        title=f"{Path(args.take).name}: observed markers over the solved skeleton")
         print(f"wrote {args.preview}")
     return 0
@@ -149,12 +157,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from perfcap.anim.io import check_output
     from perfcap.body.actor import calibrate_actor, write_actor
 
+    _inputs(args, "take", "model", "layout", "config")
+    check_suffix(args.output, JSON)
     check_output(args.output, [args.take])
     cfg = _solve_config(args)
     _threads(args)
     solver = _loaded(args)
-    take, positions, missing = _read_take(args, solver, args.take)
-    actor = calibrate_actor(solver, positions, missing, take.rate_hz, cfg, source=str(args.take))
+    from perfcap.body.c3d import take_frames
+
+    take, rate_hz = take_frames(args.take, solver.layout, args.up)
+    actor = calibrate_actor(solver, take, None, rate_hz, cfg, source=str(args.take))
     write_actor(args.output, actor, solver.layout.names, inputs=[args.take])
     import numpy as np
 
@@ -167,13 +179,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_solve_batch(args: argparse.Namespace) -> int:
     from perfcap.body.batch import format_summary, solve_batch
 
+    _inputs(args, "actor", "model", "layout", "config")
     takes = _take_paths(args.takes)
     cfg = _solve_config(args)
-    outcomes = solve_batch(takes, args.out, model=args.model, actor=args.actor, cfg=cfg, layout=args.layout,
+    outcomes = solve_batch(takes, args.output, model=args.model, actor=args.actor, cfg=cfg, layout=args.layout,
                            up=args.up, jobs=args.jobs, ray_address=args.ray,
                            log=lambda s: print(s, file=sys.stderr))
     print(format_summary(outcomes))
-    print(f"wrote {Path(args.out) / 'summary.json'}")
+    print(f"wrote {Path(args.output) / 'summary.json'}")
     return 1 if any(o.status == "failed" for o in outcomes) else 0
 
 
@@ -181,11 +194,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from perfcap.anim.io import write_text_atomic
     from perfcap.body import evaluate as E
 
-    _threads(args)
     if bool(args.takes) == bool(args.split):
         raise PerfcapError("give --takes PATHS or --split val|test (one of them)")
-    if args.max_frames is not None and args.max_frames < 3:
-        raise PerfcapError("--max-frames must be at least 3")
+    positive("--max-frames", args.max_frames, 3)
+    _inputs(args, "model", "layout", "config", "database")
+    if args.report:
+        check_suffix(args.report, JSON)
+    if args.plot:
+        check_suffix(args.plot, PLOT)
+    _threads(args)
     if args.takes:
         paths = _bvh_paths(args.takes)
     else:
@@ -215,6 +232,10 @@ def cmd_evaluate_gaps(args: argparse.Namespace) -> int:
     from perfcap.anim.io import write_text_atomic
     from perfcap.body.gapcheck import FILLS, evaluate_gaps, format_gaps
 
+    positive("--max-frames", args.max_frames, 3)
+    _inputs(args, "model", "layout", "config")
+    if args.report:
+        check_suffix(args.report, JSON)
     _threads(args)
     fills = FILLS
     if args.fills:
@@ -242,6 +263,7 @@ def cmd_evaluate_gaps(args: argparse.Namespace) -> int:
 def cmd_layout_check(args: argparse.Namespace) -> int:
     from perfcap.body.layout_check import run_check
 
+    _inputs(args, "layout")
     table, ok = run_check(args.layout, args.takes, args.num_takes, args.real, args.frame_step, args.tolerance)
     print(table)
     return 0 if ok else 1
@@ -257,7 +279,7 @@ def _lazy(module: str, func: str):
 
 # ---------------------------------------------------------------- arguments
 
-def _solve_args(p: argparse.ArgumentParser, layout: bool = True) -> None:
+def _solve_args(p: argparse.ArgumentParser, layout: bool = True, threads: bool = True) -> None:
     p.add_argument("--model", help="solver model file (default: the shipped models/body/solver.pt)")
     if layout:
         p.add_argument("--layout", help="marker layout JSON with the model's markers, any order, matched by name "
@@ -267,61 +289,61 @@ def _solve_args(p: argparse.ArgumentParser, layout: bool = True) -> None:
                                     "the defaults, docs/body.md)")
     p.add_argument("--no-refine", action="store_true",
                    help="skip the marker fit after the network (faster, less exact)")
-    p.add_argument("--fp32", action="store_true",
-                   help="run the network in float32 (default: bfloat16 where the CPU has AMX, else float32)")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1,
-                   help="torch threads (default: this machine's cores, %(default)s)")
+    add_fp32(p)
+    if threads:
+        add_threads(p)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     body = sub.add_parser("body", help="robust body solving from optical markers")
-    bs = body.add_subparsers(dest="command", metavar="COMMAND")
-    bs.required = True
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    bs = commands(body, "command")
 
-    p = bs.add_parser("prepare", help="cache a BVH database into one array file for training", formatter_class=fmt)
+    p = bs.add_parser("prepare", help="cache a BVH database into one array file for training")
     p.add_argument("bvh", nargs="*", help="BVH files, folders or globs (default: the Bandai data in ../shared)")
-    p.add_argument("-o", "--output", default="cache/bandai.npz", help="database cache to write")
+    add_output(p, "database cache to write (.npz)", default="cache/bandai.npz")
     p.set_defaults(func=cmd_prepare)
 
-    p = bs.add_parser("train", help="train the solver network", formatter_class=fmt)
+    p = bs.add_parser("train", help="train the solver network")
     p.add_argument("--config", required=True, help="TOML training config (configs/body_default.toml)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
     p = bs.add_parser("solve", help="solve a marker take (C3D, TRC, CSV, npz) to a BVH")
     p.add_argument("take", help="marker take: .c3d, .trc, .csv or .npz")
-    p.add_argument("-o", "--output", required=True, help="output .bvh (or .bvh.gz, gzipped)")
+    add_output(p, "output .bvh (or .bvh.gz, gzipped)", required=True)
     p.add_argument("--actor", help="actor profile from 'perfcap body calibrate' (default: calibrate on this take)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="use the layout's mean marker offsets instead of calibrating on the take")
     _solve_args(p)
     p.add_argument("--preview", help="also render the observed markers over the solved skeleton (.mp4 or .gif)")
-    p.add_argument("--report", help="write a JSON report (marker reconstruction error, samples used, settings)")
+    add_report(p, "also write a JSON report (marker reconstruction error, samples used, settings) here (.json)")
     p.set_defaults(func=cmd_solve)
 
     p = bs.add_parser("calibrate", help="measure an actor's marker offsets and bone lengths on one take")
     p.add_argument("take", help="a take of the actor (a range-of-motion take is best): .c3d, .trc, .csv or .npz")
-    p.add_argument("-o", "--output", required=True, help="actor profile to write (.json)")
+    add_output(p, "actor profile to write (.json)", required=True)
     _solve_args(p)
     p.set_defaults(func=cmd_calibrate)
 
     p = bs.add_parser("solve-batch", help="solve many takes into a folder (resumable; local jobs or Ray)")
     p.add_argument("takes", nargs="+", help="marker takes: files, folders or globs")
-    p.add_argument("--out", required=True, help="output folder: NAME.bvh and NAME.json per take, summary.json")
+    add_output(p, "output folder: NAME.bvh and NAME.json per take, summary.json", required=True, metavar="FOLDER")
     p.add_argument("--actor", help="actor profile for every take (default: calibrate on each take)")
     p.add_argument("--no-calibrate", action="store_true", help="use the layout's mean marker offsets")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine (default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine (each gets cores / jobs "
+                                                       "torch threads)")
     p.add_argument("--ray", metavar="ADDRESS",
-                   help="run the takes as tasks on this Ray cluster ('local': start one on this machine)")
-    _solve_args(p)
+                   help="run the takes as tasks on this Ray cluster ('local': start one on this machine; "
+                        "default: local worker processes)")
+    _solve_args(p, threads=False)  # each worker takes cores / jobs threads
     p.set_defaults(func=cmd_solve_batch)
 
-    p = bs.add_parser("evaluate", help="evaluate a solver on held-out takes with synthetic noise", formatter_class=fmt)
-    p.add_argument("--takes", nargs="+", metavar="PATH", help="BVH takes: files, folders or globs")
+    p = bs.add_parser("evaluate", help="evaluate a solver on held-out takes with synthetic noise")
+    p.add_argument("--takes", nargs="+", metavar="PATH", help="BVH takes: files, folders or globs (or --split)")
     p.add_argument("--split", choices=["val", "test"],
                    help="the model's held-out takes: val (what choices were made on) or test (reported)")
-    p.add_argument("--max-takes", type=int, help="at most this many takes, spread evenly over the list")
+    p.add_argument("--max-takes", type=int, help="at most this many takes, spread evenly over the list "
+                                                 "(default: all)")
     p.add_argument("--database", help="database cache for --split (default: the model's training database)")
     p.add_argument("--noise", choices=["none", "paper", "jitter", "gaps", "swaps", "all"], default="paper",
                    help="marker corruption (docs/body-evaluate.md)")
@@ -330,28 +352,30 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="hand the solver the true marker configuration (an oracle figure; default: the solver "
                         "finds it, as for a user)")
     p.add_argument("--actor-takes", type=int, default=0, metavar="N",
-                   help="deal the takes to actors of N takes; calibrate each on its longest, solve the rest with it")
+                   help="deal the takes to actors of N takes; calibrate each on its longest, solve the rest with "
+                        "it (0: no actors)")
     p.add_argument("--seed", type=int, default=0, help="corruption and configuration seed")
-    p.add_argument("--max-frames", type=int, help="solve only the first N frames of each take")
+    add_max_frames(p, "solve only the first N frames of each take (default: all)")
     p.add_argument("--proportions", action="store_true", help="also sample actor proportions per take")
-    p.add_argument("--layout", help="marker layout JSON for the baseline (the neural solver uses its model's)")
+    p.add_argument("--layout", help="marker layout JSON for the baseline (default: the model's; the neural solver "
+                                    "always uses its model's)")
     _solve_args(p, layout=False)
-    p.add_argument("--report", help="write the JSON report here")
-    p.add_argument("--plot", help="write the error histograms here (.png, .pdf, .svg)")
+    add_report(p)
+    p.add_argument("--plot", help="also write the error histograms here (.png, .pdf, .svg)")
     p.set_defaults(func=cmd_evaluate)
 
     p = bs.add_parser("evaluate-gaps", help="how far real occlusion patterns move the joints of complete real takes, "
-                                            "per gap filling", formatter_class=fmt)
+                                            "per gap filling")
     p.add_argument("--takes", nargs="+", help="complete real takes (default: CMU 85_02 and HDM05 in ../shared)")
     p.add_argument("--fills", help="comma-separated METHOD:SECONDS, METHOD one of none, linear, spline, rigid "
                                    "(default: none, linear:0.1, linear:1, spline:1, rigid:2)")
-    p.add_argument("--max-frames", type=int, default=1200, help="frames of each take")
+    add_max_frames(p, "frames of each take", default=1200)
     p.add_argument("--seed", type=int, default=0, help="gap pattern seed")
     _solve_args(p)
-    p.add_argument("--report", help="write the JSON report here")
+    add_report(p)
     p.set_defaults(func=cmd_evaluate_gaps)
 
-    p = bs.add_parser("layout-check", help="compare layout marker distances with real captures", formatter_class=fmt)
+    p = bs.add_parser("layout-check", help="compare layout marker distances with real captures")
     p.add_argument("--layout", help="layout JSON (default: the built-in 41-marker CMU/HDM05 layout)")
     p.add_argument("--takes", nargs="+", help="BVH takes to synthesize on (default: 30 Bandai takes in ../shared)")
     p.add_argument("--num-takes", type=int, default=30, help="how many default takes")
@@ -362,17 +386,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = bs.add_parser("preview", help="render skeleton, clean and corrupted markers to a video")
     p.add_argument("take", help="a BVH take (.bvh or .bvh.gz)")
-    p.add_argument("-o", "--output", required=True, help="preview video, .mp4 or .gif")
+    add_output(p, "preview video, .mp4 or .gif", required=True)
     p.add_argument("--layout", help="marker layout JSON (default: the 41-marker CMU/HDM05 set)")
-    p.add_argument("--noise", default="paper", help="none, paper, jitter, gaps, swaps or all (default paper)")
+    p.add_argument("--noise", choices=["none", "paper", "jitter", "gaps", "swaps", "all"], default="paper",
+                   help="marker corruption")
     p.add_argument("--names", action="store_true", help="draw marker names")
-    p.add_argument("--max-frames", type=int, help="only the first N frames")
-    p.add_argument("--seed", type=int, default=0, help="corruption seed (default 0)")
+    add_max_frames(p, "only the first N frames (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="corruption seed")
     p.set_defaults(func=_lazy("perfcap.cli.body_preview", "run"))
 
     p = bs.add_parser("demo", help="synthesize, corrupt and preview a built-in take, then solve it (no ../shared)")
-    p.add_argument("-o", "--output", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--noise", default="paper", help="marker corruption (default paper)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    add_output(p, "output folder", default="out/demo", metavar="FOLDER")
+    p.add_argument("--noise", choices=["none", "paper", "jitter", "gaps", "swaps", "all"], default="paper",
+                   help="marker corruption")
+    p.add_argument("--seed", type=int, default=0, help="seed")
     p.add_argument("--model", help="solver model (default: the shipped model)")
     p.set_defaults(func=_lazy("perfcap.cli.body_preview", "run_demo"))

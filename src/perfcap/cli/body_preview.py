@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from perfcap.errors import PerfcapError
+from perfcap.cli.common import VIDEO, check_suffix, positive, require_file
+from perfcap.errors import no_such
 
 DEMO_TAKE = Path(__file__).resolve().parents[1] / "data" / "demo" / "demo_take.bvh"
 
@@ -37,6 +38,11 @@ def synthesize(bvh_path: str | Path, layout_path: str | None, noise: str, seed: 
 def run(args: argparse.Namespace) -> int:
     from perfcap.body.preview import render_preview
 
+    require_file(args.take)
+    if args.layout:
+        require_file(args.layout)
+    check_suffix(args.output, VIDEO)
+    positive("--max-frames", args.max_frames)
     bvh, layout, g_pos, clean, x, occ, _ = synthesize(args.take, args.layout, args.noise, args.seed, args.max_frames)
     out = render_preview(bvh.skeleton, g_pos, clean, x, occ, layout.names, args.output, fps=bvh.fps,
                          show_names=args.names, inputs=[args.take], title=f"{Path(args.take).name} noise={args.noise}")
@@ -51,7 +57,12 @@ def run_demo(args: argparse.Namespace) -> int:
     from perfcap.body.solve import DEFAULT_MODEL, load_solver, solve
 
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    model = Path(args.model) if args.model else DEFAULT_MODEL
+    if not model.exists():
+        raise no_such(model, hint="the solver model to solve the demo with")
+    from perfcap.anim.io import check_output
+
+    check_output(out / "solved.bvh")  # the folder, made (or the one error when it cannot be)
     bvh, layout, g_pos, clean, x, occ, _ = synthesize(DEMO_TAKE, None, args.noise, args.seed, None)
     missing = occ.copy()
     take = MarkerTake(names=list(layout.names), positions=np.where(missing[..., None], 0.0, x),
@@ -61,9 +72,6 @@ def run_demo(args: argparse.Namespace) -> int:
                    title=f"demo take, noise={args.noise}")
     print(f"wrote {out / 'demo_markers.npz'} and {out / 'markers.mp4'} "
           f"({x.shape[0]} frames, {occ.mean() * 100:.1f} % occluded)")
-    model = Path(args.model) if args.model else DEFAULT_MODEL
-    if not model.exists():
-        raise PerfcapError(f"{model}: no solver model to solve the demo with")
     solver = load_solver(model)
     # Solved as 'perfcap body solve' solves a user's take: from the markers alone, the marker
     # configuration found on the take (the demo knows the true one, ``z``; a user does not).

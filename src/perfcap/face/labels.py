@@ -30,10 +30,11 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 # mediapipe face mesh index of each iBUG-68 point (subject's right side first, as in iBUG).
 MP_TO_IBUG68: tuple[int, ...] = (
@@ -72,6 +73,8 @@ class Labels:
         self.found = np.asarray(self.found, bool)
         if self.points.ndim != 3 or self.points.shape[2] != 2 or self.points.shape[0] != len(self.frames):
             raise PerfcapError(f"labels: points must be [N, K, 2] for N frames, got {self.points.shape}")
+        if np.isinf(self.points).any():  # NaN marks a lost point; infinity (or beyond float32) is damage
+            raise PerfcapError("labels: a point coordinate is infinite or beyond float32")
         if len(self.found) != len(self.frames):
             raise PerfcapError("labels: found must have one entry per frame")
         if len(np.unique(self.frames)) != len(self.frames):
@@ -111,11 +114,11 @@ def interocular(points: np.ndarray, eyes: tuple[int, int] = IBUG68_EYE_OUTER) ->
 # ---------------------------------------------------------------- writing
 
 
-def csv_text(lab: Labels) -> str:
-    """The CSV form (see module doc); coordinates with 3 decimals, lost frames with empty point cells."""
+def write_csv(lab: Labels, fh: TextIO) -> None:
+    """The CSV form (see module doc) to ``fh``, row by row; coordinates with 3 decimals, lost frames with
+    empty point cells."""
     k = lab.n_points
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv.writer(fh, lineterminator="\n")
     w.writerow(["frame", "time_s", "found", "confidence"] + [f"{a}{i}" for i in range(k) for a in "xy"])
     fps = lab.fps or 0.0
     for r in range(len(lab.frames)):
@@ -124,21 +127,35 @@ def csv_text(lab: Labels) -> str:
         pts = lab.points[r].reshape(-1)
         cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in pts] if lab.found[r] else [""] * (2 * k)
         w.writerow([int(lab.frames[r]), t, int(bool(lab.found[r])), c] + cells)
-    return buf.getvalue()
 
 
-def json_obj(lab: Labels) -> dict:
-    """The JSON form (see module doc) as a dict."""
-    out = {"format": "perfcap-face-landmarks", "version": 1, "n_points": lab.n_points,
-           "width": lab.width, "height": lab.height, "fps": lab.fps, "meta": lab.meta, "frames": []}
+def csv_text(lab: Labels) -> str:
+    return _text(write_csv, lab)
+
+
+def _frame_record(lab: Labels, r: int) -> dict:
+    f = bool(lab.found[r])
+    rec = {"frame": int(lab.frames[r]), "found": f}
+    if lab.confidence is not None and np.isfinite(lab.confidence[r]):
+        rec["confidence"] = round(float(lab.confidence[r]), 4)
+    rec["points"] = [[round(float(x), 3), round(float(y), 3)] for x, y in lab.points[r]] if f else None
+    return rec
+
+
+def write_json(lab: Labels, fh: TextIO) -> None:
+    """The JSON form (see module doc) to ``fh``, a frame's record at a time (compact separators)."""
+    head = {"format": "perfcap-face-landmarks", "version": 1, "n_points": lab.n_points,
+            "width": lab.width, "height": lab.height, "fps": lab.fps, "meta": lab.meta}
+    fh.write(json.dumps(head, separators=(",", ":"))[:-1] + ',"frames":[')
     for r in range(len(lab.frames)):
-        f = bool(lab.found[r])
-        rec = {"frame": int(lab.frames[r]), "found": f}
-        if lab.confidence is not None and np.isfinite(lab.confidence[r]):
-            rec["confidence"] = round(float(lab.confidence[r]), 4)
-        rec["points"] = [[round(float(x), 3), round(float(y), 3)] for x, y in lab.points[r]] if f else None
-        out["frames"].append(rec)
-    return out
+        fh.write(("," if r else "") + json.dumps(_frame_record(lab, r), separators=(",", ":")))
+    fh.write("]}\n")
+
+
+def _text(writer, lab: Labels) -> str:
+    buf = io.StringIO()
+    writer(lab, buf)
+    return buf.getvalue()
 
 
 def pts_text(points: np.ndarray) -> str:
@@ -156,14 +173,10 @@ def save_labels(lab: Labels, path: str | os.PathLike, inputs: list[str | os.Path
 
     p = Path(path)
     name = p.name.lower()
-    if name.endswith(".csv"):
-        write_text_atomic(p, csv_text(lab), inputs)
-    elif name.endswith(".csv.gz"):
+    if name.endswith((".csv", ".csv.gz", ".json")):  # streamed: an hour of landmarks is never one string
         with atomic_path(p, inputs) as tmp:
-            with gzip.open(tmp, "wt", compresslevel=9) as f:
-                f.write(csv_text(lab))
-    elif name.endswith(".json"):
-        write_text_atomic(p, json.dumps(json_obj(lab), separators=(",", ":")) + "\n", inputs)
+            with (gzip.open(tmp, "wt", compresslevel=9) if name.endswith(".gz") else open(tmp, "w")) as f:
+                (write_json if name.endswith(".json") else write_csv)(lab, f)
     elif name.endswith(".npz"):
         with atomic_path(p, inputs) as tmp:
             np.savez_compressed(
@@ -187,28 +200,56 @@ def save_labels(lab: Labels, path: str | os.PathLike, inputs: list[str | os.Path
 
 # ---------------------------------------------------------------- reading
 
+MAX_FRAME = 2**31 - 1  # a frame index past this is a damaged file, not a video
+MAX_POINTS = 100_000
+
 
 def _num(s: str, where: str) -> float:
+    """A cell as a float: empty or ``nan`` is a missing point (NaN); infinity or text is an error."""
     s = s.strip()
     if s == "" or s.lower() == "nan":
         return float("nan")
     try:
-        return float(s)
+        v = float(s)
     except ValueError:
-        raise PerfcapError(f"{where}: not a number: {s!r}") from None
+        raise PerfcapError(f"{where}: not a number: {s[:40]!r}") from None
+    if not np.isfinite(v):
+        raise PerfcapError(f"{where}: not a finite number: {s[:40]!r}")
+    return v
+
+
+def _frame_index(v, where: str) -> int:
+    """A frame index: a whole number 0 .. :data:`MAX_FRAME` (a JSON float like ``7.0`` counts)."""
+    ok = isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+    if isinstance(v, (float, np.floating)):
+        ok = bool(np.isfinite(v)) and v == int(v)
+    if not ok or not 0 <= v <= MAX_FRAME:
+        raise PerfcapError(f"{where}: bad frame index {v!r}"[:200])
+    return int(v)
+
+
+def _labels(p: Path, *args, **kw) -> Labels:
+    """:class:`Labels` from a file's contents; its own checks' errors name the file."""
+    try:
+        return Labels(*args, **kw)
+    except PerfcapError as e:
+        raise PerfcapError(f"{p}: {str(e).removeprefix('labels: ')}") from None
 
 
 def _read_csv(p: Path) -> Labels:
-    opener = gzip.open if p.name.lower().endswith(".gz") else open
-    with opener(p, "rt", newline="") as f:
-        rows = list(csv.reader(f))
+    from perfcap.anim.io import read_text
+
+    try:
+        rows = list(csv.reader(io.StringIO(read_text(p, "a CSV label file"), newline="")))
+    except csv.Error as e:  # a NUL byte, an unclosed quote at the end
+        raise PerfcapError(f"{p}: not a CSV label file ({e})") from None
     if not rows:
         raise PerfcapError(f"{p}: empty label file")
     head = [h.strip().lower() for h in rows[0]]
     if "frame" not in head:
-        raise PerfcapError(f"{p}: CSV labels need a 'frame' column (header: {','.join(head[:6])}...)")
-    xs = sorted((int(h[1:]), j) for j, h in enumerate(head) if re.fullmatch(r"x\d+", h))
-    ys = sorted((int(h[1:]), j) for j, h in enumerate(head) if re.fullmatch(r"y\d+", h))
+        raise PerfcapError(f"{p}: CSV labels need a 'frame' column (header: {','.join(head[:6])[:200]}...)")
+    xs = sorted((int(h[1:]), j) for j, h in enumerate(head) if re.fullmatch(r"x\d{1,6}", h, re.ASCII))
+    ys = sorted((int(h[1:]), j) for j, h in enumerate(head) if re.fullmatch(r"y\d{1,6}", h, re.ASCII))
     if not xs or [i for i, _ in xs] != [i for i, _ in ys] or [i for i, _ in xs] != list(range(len(xs))):
         raise PerfcapError(f"{p}: CSV labels need columns x0,y0,...,xK-1,yK-1")
     jf = head.index("frame")
@@ -221,10 +262,7 @@ def _read_csv(p: Path) -> Labels:
         if len(row) != len(head):
             raise PerfcapError(f"{p} line {n}: {len(row)} cells, header has {len(head)}")
         where = f"{p} line {n}"
-        fr = _num(row[jf], where)
-        if not np.isfinite(fr) or fr != int(fr) or fr < 0:
-            raise PerfcapError(f"{where}: bad frame index {row[jf]!r}")
-        frames.append(int(fr))
+        frames.append(_frame_index(_num(row[jf], where), where))
         xy = np.array([[_num(row[jx], where), _num(row[jy], where)] for (_, jx), (_, jy) in zip(xs, ys)])
         pts.append(xy)
         fd = np.isfinite(xy).all() if jfound is None else row[jfound].strip() in ("1", "true", "True")
@@ -232,48 +270,84 @@ def _read_csv(p: Path) -> Labels:
         conf.append(_num(row[jconf], where) if jconf is not None else np.nan)
     if not frames:
         raise PerfcapError(f"{p}: no label rows")
-    pts_a = np.array(pts, np.float32)
+    with np.errstate(over="ignore"):  # beyond float32 becomes inf, which Labels refuses
+        pts_a = np.array(pts, np.float32)
     found_a = np.array(found)
     pts_a[~found_a] = np.nan
-    return Labels(np.array(frames), pts_a, found_a, np.array(conf) if jconf is not None else None)
+    return _labels(p, np.array(frames), pts_a, found_a, np.array(conf) if jconf is not None else None)
+
+
+def _size(d: dict, key: str, p: Path) -> int | None:
+    v = d.get(key)
+    if v is None or v == 0:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 < v < 1 << 20:
+        raise PerfcapError(f"{p}: {key} must be a positive whole number of pixels, got {v!r}"[:200])
+    return v
+
+
+def _fps(v, p: Path) -> float | None:
+    if v is None or v == 0:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1e6:  # NaN fails too
+        raise PerfcapError(f"{p}: fps must be a positive number, got {v!r}"[:200])
+    return float(v)
 
 
 def _read_json(p: Path) -> Labels:
+    from perfcap.anim.io import read_text
+
     try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise PerfcapError(f"{p}: not valid JSON ({e})") from None
+        d = json.loads(read_text(p, "a JSON label file"))
+    except (ValueError, RecursionError) as e:  # JSONDecodeError is a ValueError; deep nesting recurses
+        raise PerfcapError(f"{p}: not valid JSON ({str(e)[:200]})") from None
     recs = d.get("frames") if isinstance(d, dict) else d
     if not isinstance(recs, list) or not recs:
         raise PerfcapError(f"{p}: JSON labels need a non-empty 'frames' list")
-    k = d.get("n_points") if isinstance(d, dict) else None
+    if not all(isinstance(r, dict) for r in recs):
+        raise PerfcapError(f"{p}: every entry of 'frames' must be an object with 'frame' and 'points'")
+    dd = d if isinstance(d, dict) else {}
+    k = dd.get("n_points")
     if k is None:
-        k = next((len(r["points"]) for r in recs if r.get("points")), None)
-    if not k:
-        raise PerfcapError(f"{p}: no points in any frame")
+        k = next((len(r["points"]) for r in recs if isinstance(r.get("points"), list) and r["points"]), None)
+    if isinstance(k, bool) or not isinstance(k, int) or not 0 < k <= MAX_POINTS:
+        raise PerfcapError(f"{p}: n_points must be 1 to {MAX_POINTS}, got {k!r}" if k else f"{p}: no points in any frame")
     frames, pts, found, conf = [], [], [], []
     for r in recs:
         if "frame" not in r:
             raise PerfcapError(f"{p}: a frame record has no 'frame' key")
+        where = f"{p}: frame {str(r['frame'])[:40]}"
         pt = r.get("points")
         f = bool(r.get("found", pt is not None)) and pt is not None
         a = np.full((k, 2), np.nan, np.float32)
         if f:
-            a = np.array(pt, np.float32)
+            try:
+                a = np.array(pt, np.float64)
+            except (TypeError, ValueError):  # ragged lists, text
+                raise PerfcapError(f"{where}: points must be [[x, y], ...] numbers") from None
             if a.shape != (k, 2):
-                raise PerfcapError(f"{p}: frame {r['frame']} has points of shape {a.shape}, expected ({k}, 2)")
-        frames.append(int(r["frame"]))
+                raise PerfcapError(f"{where}: points of shape {a.shape}, expected ({k}, 2)")
+        c = r.get("confidence", np.nan)
+        c = np.nan if c is None else c
+        number = isinstance(c, (int, float)) and not isinstance(c, bool)
+        if not number or (c == c and not abs(c) <= 1e9):  # NaN (c != c) is no confidence; inf is damage
+            raise PerfcapError(f"{where}: confidence must be a number, got {c!r}"[:200])
+        frames.append(_frame_index(r["frame"], where))
         pts.append(a)
         found.append(f)
-        conf.append(float(r.get("confidence", np.nan)))
-    dd = d if isinstance(d, dict) else {}
-    return Labels(np.array(frames), np.array(pts), np.array(found), np.array(conf), dd.get("width"),
-                  dd.get("height"), dd.get("fps"), dd.get("meta") or {})
+        conf.append(float(c))
+    meta = dd.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise PerfcapError(f"{p}: meta must be an object")
+    return _labels(p, np.array(frames), np.array(pts), np.array(found), np.array(conf), _size(dd, "width", p),
+                   _size(dd, "height", p), _fps(dd.get("fps"), p), meta)
 
 
 def read_pts(p: Path) -> np.ndarray:
     """One iBUG ``.pts`` file -> ``[K, 2]`` 0-based pixel coordinates."""
-    txt = p.read_text().split("\n")
+    from perfcap.anim.io import read_text
+
+    txt = read_text(p, "an iBUG .pts file").split("\n")
     try:
         a = txt.index("{") if "{" in txt else [l.strip() for l in txt].index("{")
         b = [l.strip() for l in txt].index("}")
@@ -283,26 +357,70 @@ def read_pts(p: Path) -> np.ndarray:
     for n, line in enumerate(txt[a + 1 : b], start=a + 2):
         parts = line.split()
         if len(parts) != 2:
-            raise PerfcapError(f"{p} line {n}: expected 'x y', got {line!r}")
+            raise PerfcapError(f"{p} line {n}: expected 'x y', got {line[:80]!r}")
         pts.append([_num(parts[0], f"{p} line {n}") - 1, _num(parts[1], f"{p} line {n}") - 1])
+    if not pts:
+        raise PerfcapError(f"{p}: no points between '{{' and '}}'")
     m = re.search(r"n_points:\s*(\d+)", "\n".join(txt[:a]))
     if m and int(m.group(1)) != len(pts):
-        raise PerfcapError(f"{p}: header says {m.group(1)} points, file has {len(pts)}")
-    return np.array(pts, np.float32)
+        raise PerfcapError(f"{p}: header says {m.group(1)[:20]} points, file has {len(pts)}")
+    with np.errstate(over="ignore"):  # beyond float32 becomes inf, which Labels refuses
+        return np.array(pts, np.float32)
 
 
 def _frame_from_name(p: Path) -> int:
-    nums = re.findall(r"\d+", p.stem)
+    nums = re.findall(r"\d+", p.stem, re.ASCII)
     if not nums:
         raise PerfcapError(f"{p}: a .pts file name must contain its frame number (e.g. frame_000123.pts)")
-    return int(nums[-1])
+    return _frame_index(int(nums[-1][-12:]), str(p))
+
+
+def _read_npz(p: Path) -> Labels:
+    from perfcap.anim.io import read_npz
+
+    z = read_npz(p, "a perfcap label .npz")
+    missing = [k for k in ("frames", "points", "found") if k not in z]
+    if missing:
+        raise PerfcapError(f"{p}: not a perfcap label .npz (lacks {', '.join(missing)})")
+    frames, points, found = z["frames"], z["points"], z["found"]
+    conf = z.get("confidence")
+    if frames.ndim != 1 or frames.dtype.kind not in "iu" or (len(frames) and not 0 <= frames.min() <= frames.max() <= MAX_FRAME):
+        raise PerfcapError(f"{p}: frames must be [N] frame indices 0 .. {MAX_FRAME}")
+    if points.ndim != 3 or points.shape[2:] != (2,) or points.shape[0] != len(frames) or points.dtype.kind not in "fiu" \
+            or np.isinf(points).any() or len(frames) == 0:
+        raise PerfcapError(f"{p}: points must be [{len(frames)}, K, 2] numbers (NaN where not found), got "
+                           f"{points.shape} {points.dtype}")
+    if found.shape != frames.shape or found.dtype.kind not in "biu":
+        raise PerfcapError(f"{p}: found must be [{len(frames)}] booleans")
+    if conf is not None and (conf.shape != frames.shape or conf.dtype.kind not in "fiu" or np.isinf(conf).any()):
+        raise PerfcapError(f"{p}: confidence must be [{len(frames)}] numbers")
+
+    def scalar(key: str, kinds: str):
+        v = z.get(key)
+        if v is None:
+            return 0
+        if v.shape != () or v.dtype.kind not in kinds:
+            raise PerfcapError(f"{p}: {key} must be one number")
+        return v.item()
+
+    w, h, fps = scalar("width", "iu"), scalar("height", "iu"), scalar("fps", "fiu")
+    meta = {}
+    if "meta" in z:
+        try:
+            meta = json.loads(str(z["meta"]))
+        except (ValueError, RecursionError):
+            meta = None
+        if not isinstance(meta, dict):
+            raise PerfcapError(f"{p}: meta must be a JSON object")
+    return _labels(p, frames, points, found.astype(bool), conf, _size({"w": w}, "w", p), _size({"h": h}, "h", p),
+                   _fps(fps, p), meta)
 
 
 def load_labels(path: str | os.PathLike) -> Labels:
     """Read labels from ``.csv``/``.csv.gz``/``.json``/``.npz``/``.pts`` or a folder of ``.pts`` files."""
     p = Path(path)
     if not p.exists():
-        raise PerfcapError(f"label file not found: {p}")
+        raise no_such(p, hint="a label file")
     name = p.name.lower()
     if p.is_dir():
         files = sorted(p.glob("*.pts"))
@@ -311,22 +429,15 @@ def load_labels(path: str | os.PathLike) -> Labels:
         pts = [read_pts(f) for f in files]
         if len({len(x) for x in pts}) != 1:
             raise PerfcapError(f"{p}: .pts files hold different numbers of points")
-        return Labels(np.array([_frame_from_name(f) for f in files]), np.stack(pts), np.ones(len(files), bool))
+        return _labels(p, np.array([_frame_from_name(f) for f in files]), np.stack(pts), np.ones(len(files), bool))
     if name.endswith(".pts"):
-        return Labels(np.array([_frame_from_name(p)]), read_pts(p)[None], np.ones(1, bool))
+        return _labels(p, np.array([_frame_from_name(p)]), read_pts(p)[None], np.ones(1, bool))
     if name.endswith(".csv") or name.endswith(".csv.gz"):
         return _read_csv(p)
     if name.endswith(".json"):
         return _read_json(p)
     if name.endswith(".npz"):
-        try:
-            z = np.load(p, allow_pickle=False)
-            conf = z["confidence"] if "confidence" in z else None
-            meta = json.loads(str(z["meta"])) if "meta" in z else {}
-            return Labels(z["frames"], z["points"], z["found"], conf, int(z["width"]) or None,
-                          int(z["height"]) or None, float(z["fps"]) or None, meta)
-        except (KeyError, ValueError, OSError) as e:
-            raise PerfcapError(f"{p}: not a perfcap label .npz ({e})") from None
+        return _read_npz(p)
     raise PerfcapError(f"unknown label format: {p} (use .csv, .csv.gz, .json, .npz, .pts or a folder)")
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from perfcap.anim.filters import one_euro
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, check_suffix
 from perfcap.face.augment import normalize, to_gray
 from perfcap.face.crop import Crop, CropStabilizer, crop_from_points, crop_matrix, from_crop, search_windows, warp
 from perfcap.face.labels import Labels, save_labels
@@ -158,7 +158,12 @@ class Tracker:
         """Track frames ``start .. stop-1`` of ``video``; optionally write an overlay video."""
         info = video_info(video)
         k = self.model.cfg.n_points
-        idx, raw, score, crops = [], [], [], []
+        # one row per frame in arrays that grow by half when full: an hour of video is a few arrays, not
+        # a list of objects per frame
+        cap = max(16, (stop or info.n_frames or 0) - start)
+        idx, score = np.zeros(cap, np.int64), np.zeros(cap, np.float32)
+        raw, crops = np.full((cap, k, 2), np.nan, np.float32), np.full((cap, 4), np.nan)
+        n = 0
         bar = None
         if progress:
             from tqdm import tqdm
@@ -168,27 +173,37 @@ class Tracker:
                        mininterval=1.0 if sys.stderr.isatty() else 30.0)
         t0 = time.time()
         for i, pts, sc, c in self.track_frames(iter_frames(video, start, stop)):
-            idx.append(i)
-            raw.append(np.full((k, 2), np.nan, np.float32) if pts is None else pts.astype(np.float32))
-            score.append(sc)
-            crops.append([np.nan] * 4 if c is None else c.as_array())
+            if n == len(idx):
+                idx, score, raw, crops = _grown(idx), _grown(score), _grown(raw), _grown(crops)
+            idx[n], score[n] = i, sc
+            if pts is not None:
+                raw[n] = pts
+            if c is not None:
+                crops[n] = c.as_array()
+            n += 1
             if bar is not None:
                 bar.update(1)
         dt = time.time() - t0
         if bar is not None:
             bar.close()
-        if not idx:
+        if not n:
             raise PerfcapError(f"{video}: no frames in the range {start}..{stop}")
-        raw_a = np.stack(raw)
+        raw_a = raw[:n]
         found = np.isfinite(raw_a).all(axis=(1, 2))
         pts_f = filter_points(raw_a, found, info.fps, self.smooth)
-        res = TrackResult(np.array(idx), pts_f, raw_a, found, np.array(score, np.float32), np.array(crops),
-                          info.fps, info.width, info.height, len(idx) / max(dt, 1e-9),
+        res = TrackResult(idx[:n], pts_f, raw_a, found, score[:n], crops[:n],
+                          info.fps, info.width, info.height, n / max(dt, 1e-9),
                           {"model": Path(self.model_path).name, "video": Path(video).name, "smooth": self.smooth,
                            "landmark_set": self.pkg.get("meta", {}).get("labels_meta", {}).get("landmark_set")})
         if overlay:
             write_overlay(video, res, overlay)
         return res
+
+
+def _grown(a: np.ndarray) -> np.ndarray:
+    """``a`` with half as many rows again, the new ones 0 (integers) or NaN."""
+    more = np.full((len(a) // 2 + 16,) + a.shape[1:], 0 if a.dtype.kind in "iu" else np.nan, a.dtype)
+    return np.concatenate([a, more])
 
 
 def draw(rgb: np.ndarray, pts: np.ndarray | None, found: bool, frame: int) -> np.ndarray:
@@ -218,8 +233,7 @@ def write_overlay(video: str | os.PathLike, res: TrackResult, out: str | os.Path
 def write_outputs(res: TrackResult, out: str | os.PathLike, inputs=()) -> list[Path]:
     """Write ``out`` (.csv or .json) and its sibling of the other format. Returns both paths."""
     p = Path(out)
-    if p.suffix.lower() not in (".csv", ".json"):
-        raise PerfcapError(f"track output must end in .csv or .json: {p}")
+    check_suffix(p, (".csv", ".json"))
     other = p.with_suffix(".json" if p.suffix.lower() == ".csv" else ".csv")
     lab = res.labels()
     for q in (p, other):

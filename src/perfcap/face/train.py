@@ -22,7 +22,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from perfcap.errors import PerfcapError
+from perfcap.anim.io import atomic_path, write_text_atomic
+from perfcap.errors import PerfcapError, no_such
+from perfcap.modelfile import load_checkpoint, plain
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
 from perfcap.face.labels import Labels, check_against_video, interocular
@@ -157,7 +159,7 @@ def train(
     step, best, history, t_spent = 0, float("inf"), [], 0.0
     ck = out / "ckpt.pt"
     if resume and ck.exists():
-        st = torch.load(ck, map_location="cpu", weights_only=False)
+        st = load_checkpoint(ck, "a perfcap face training checkpoint")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
         step, best, history, t_spent = st["step"], st["best"], st["history"], st.get("time_s", 0.0)
@@ -174,9 +176,8 @@ def train(
         st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
               "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg),
               "model_config": cfg.model.to_dict(), "meta": meta, "time_s": t_spent}
-        tmp = path.with_suffix(".tmp")
-        torch.save(st, tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            torch.save(plain(st), tmp)  # tensors and plain data: loads with weights_only
 
     bar = None
     if progress:
@@ -231,18 +232,16 @@ def train(
         bar.close()
     summary = {"steps": step, "best_val_nme": best, "train_time_s": round(t_spent, 1), "history": history,
                "params": n_params(model), "config": asdict(cfg), "meta": meta}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
     return summary
 
 
 def export_model(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
     """Write the shipped form of a checkpoint: weights (fp16 when ``half``), model config, metadata."""
-    st = torch.load(ckpt, map_location="cpu", weights_only=False)
+    st = load_checkpoint(ckpt, "a perfcap face training checkpoint")
     sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
     pkg = {"format": "perfcap-face-model", "version": 1, "model": sd, "model_config": st["model_config"],
            "meta": st["meta"], "step": st["step"], "train_time_s": st.get("time_s"), "history": st["history"]}
-    from perfcap.anim.io import atomic_path
-
     with atomic_path(out, [ckpt]) as tmp:
         torch.save(pkg, tmp)
     return Path(out)
@@ -252,14 +251,12 @@ def load_model(path: str | os.PathLike) -> tuple[LandmarkNet, dict]:
     """A shipped model or a training checkpoint -> ``(model in eval mode, float32), package dict``."""
     p = Path(path)
     if not p.exists():
-        raise PerfcapError(f"model not found: {p}")
-    try:
-        st = torch.load(p, map_location="cpu", weights_only=True)  # tensors and plain data: no code runs on load
-        cfg = ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in st["model_config"].items()})
-        model = LandmarkNet(cfg)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in st["model"].items()})
-    except PerfcapError:
-        raise
-    except Exception as e:
-        raise PerfcapError(f"{p}: not a perfcap face model ({type(e).__name__}: {e})") from None
-    return model.eval(), st
+        raise no_such(p, hint="a face model")
+    from perfcap.modelfile import build_model, config_from, load_checkpoint
+
+    what = "a perfcap face model"
+    st = load_checkpoint(p, what)  # tensors and plain data: no code runs on load
+    cfg = config_from(ModelConfig, st.get("model_config"), p, what)
+    if cfg.size < 2 ** (len(cfg.widths) + 1) or min(cfg.widths + (cfg.stem, cfg.blocks, cfg.hidden, cfg.n_points)) < 1:
+        raise PerfcapError(f"{p}: not {what} (config out of range: {cfg})")
+    return build_model(lambda: LandmarkNet(cfg), st.get("model"), p, what), st

@@ -15,7 +15,7 @@ from typing import Iterator
 
 import numpy as np
 
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ def _open(path: str | os.PathLike):
 
     p = Path(path)
     if not p.exists():
-        raise PerfcapError(f"video not found: {p}")
+        raise no_such(p, hint="a video")
     try:
         c = av.open(str(p))
     except Exception as e:  # av raises many types (InvalidDataError, ...)
@@ -50,8 +50,12 @@ def video_info(path: str | os.PathLike) -> VideoInfo:
     c = _open(path)
     try:
         s = c.streams.video[0]
-        fps = float(s.average_rate or s.guessed_rate or 0) or 24.0
-        return VideoInfo(str(path), fps, int(s.frames or 0), int(s.codec_context.width), int(s.codec_context.height))
+        cc = s.codec_context
+        if cc is None or not (0 < cc.width < 1 << 15 and 0 < cc.height < 1 << 15):
+            raise PerfcapError(f"cannot read video {path}: no picture size in its video stream (damaged header?)")
+        fps = float(s.average_rate or s.guessed_rate or 0)
+        fps = fps if 0 < fps < 1e4 else 24.0  # a damaged or missing rate: the film default
+        return VideoInfo(str(path), fps, max(int(s.frames or 0), 0), int(cc.width), int(cc.height))
     finally:
         c.close()
 
@@ -68,6 +72,8 @@ def iter_frames(
     ``[H, W, 3]`` RGB ``uint8``, or ``[H, W]`` when ``gray``. A decode error in the middle of a file raises
     ``PerfcapError`` naming the frame.
     """
+    import av
+
     c = _open(path)
     fmt = "gray" if gray else "rgb24"
     i = -1
@@ -79,11 +85,18 @@ def iter_frames(
         first = s.start_time if s.start_time is not None else 0
         use_pts = seek and start > 0 and fps > 0 and tb > 0
         if use_pts:
-            c.seek(int(first + (start - 1) / fps / tb), backward=True, any_frame=False, stream=s)
+            try:
+                c.seek(int(first + (start - 1) / fps / tb), backward=True, any_frame=False, stream=s)
+            except (av.error.FFmpegError, OverflowError):  # a damaged index or timestamps: count from the start
+                yield from iter_frames(path, start, stop, step, gray, seek=False)
+                return
         try:
             for frame in c.decode(s):
                 if use_pts and frame.pts is not None:
-                    i = int(round((frame.pts - first) * tb * fps))
+                    prev, i = i, int(round((frame.pts - first) * tb * fps))
+                    if prev >= 0 and i <= prev:  # pictures come in presentation order: damaged timestamps
+                        raise PerfcapError(f"{path}: frame timestamps do not increase after frame {prev} "
+                                           "(a damaged file)")
                 else:
                     if use_pts:  # no timestamps after all: start over and count
                         yield from iter_frames(path, start, stop, step, gray, seek=False)

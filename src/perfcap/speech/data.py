@@ -26,6 +26,7 @@ import numpy as np
 from perfcap.errors import PerfcapError
 from perfcap.speech import audio as audio_mod
 from perfcap.speech import phonemes as ph
+from perfcap.speech.controls import N_CONTROLS
 from perfcap.speech.features import FPS, HOP, SR
 from perfcap.speech.rules import curves_from_phones
 
@@ -169,14 +170,23 @@ def synth_utterance(language: str, engine: str, voice: str, text: str, rng: rand
     return Utterance(a.astype(np.float32), curves, meta)
 
 
+def write_packed(path: Path, audio: list[np.ndarray], curves: list[np.ndarray], meta: list) -> None:
+    """One ``.npz`` of utterances: int16 audio ``[samples]`` and float16 curves ``[frames, C]`` each packed
+    end to end with their offsets, and ``meta`` as JSON. Written atomically: the partial file's name starts
+    with ``.``, so :func:`load_split`'s ``shard_*.npz`` never reads one half-written."""
+    from perfcap.anim.io import atomic_path
+
+    a = audio or [np.zeros(0, np.int16)]
+    c = curves or [np.zeros((0, N_CONTROLS), np.float16)]
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a file object: np.savez would add .npz to a path
+        np.savez(fh, audio=np.concatenate(a), audio_off=np.cumsum([0] + [len(x) for x in a]),
+                 curves=np.concatenate(c), curve_off=np.cumsum([0] + [len(x) for x in c]),
+                 meta=np.array(json.dumps(meta, ensure_ascii=False)))
+
+
 def write_shard(path: Path, utts: list[Utterance]) -> None:
-    a = [np.clip(u.audio * 32767, -32768, 32767).astype(np.int16) for u in utts]
-    c = [u.curves.astype(np.float16) for u in utts]
-    tmp = path.with_name("partial_" + path.name)  # not a shard_*.npz that load_split would read half-written
-    np.savez(tmp, audio=np.concatenate(a), audio_off=np.cumsum([0] + [len(x) for x in a]),
-             curves=np.concatenate(c), curve_off=np.cumsum([0] + [len(x) for x in c]),
-             meta=np.array(json.dumps([u.meta for u in utts])))
-    tmp.rename(path)
+    write_packed(path, [np.clip(u.audio * 32767, -32768, 32767).astype(np.int16) for u in utts],
+                 [u.curves.astype(np.float16) for u in utts], [u.meta for u in utts])
 
 
 def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, shard_size: int = 200,

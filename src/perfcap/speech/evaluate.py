@@ -444,11 +444,12 @@ def bf16_check(utts: list[dict], model, n: int = 40) -> dict:
 
 # ------------------------------------------------------------------------------------------ report
 def run(folder, model_path=None, split: str = "test", max_per_voice: int = 40, max_align_per_voice: int = 30,
-        real: bool = True, bf16: bool = False) -> dict:
+        real: bool = True, bf16: bool = False, compare_bf16: bool = True) -> dict:
     """The whole evaluation of a model (default the shipped one) on a split of the data cache ``folder``.
 
     ``max_per_voice``: utterances per voice for the model path; ``max_align_per_voice``: for the rules path
-    through alignment (0 skips it); ``real``: also the recordings in ``../shared/data/speech``.
+    through alignment (0 skips it); ``real``: also the recordings in ``../shared/data/speech``; ``bf16``: the
+    model path in bf16 autocast (animate runs fp32); ``compare_bf16``: also ``bf16_vs_fp32``.
     """
     if split not in SPLITS:
         raise PerfcapError(f"unknown split {split!r} (val, test)")
@@ -464,7 +465,8 @@ def run(folder, model_path=None, split: str = "test", max_per_voice: int = 40, m
     if max_align_per_voice > 0:
         rep["rules_aligned"] = {"max_per_voice": max_align_per_voice, **rules_aligned(utts, max_align_per_voice)}
     rep["nonspeech"] = nonspeech(model)
-    rep["bf16_vs_fp32"] = bf16_check(utts, model)
+    if compare_bf16:
+        rep["bf16_vs_fp32"] = bf16_check(utts, model)
     if real:
         rep["real_recordings"] = real_recordings(model)
     rep["targets"] = targets(rep)

@@ -13,7 +13,7 @@ from pathlib import Path
 from perfcap.anim import curves as curves_io
 from perfcap.anim.curves import Curves
 from perfcap.anim.io import write_text_atomic
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, unknown_suffix
 from perfcap.speech.controls import to_arkit
 from perfcap.speech.rules import mouth_cues
 
@@ -58,8 +58,7 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
     if fmt is None:
         fmt = SUFFIX_FORMATS.get(out.suffix.lower())
         if fmt is None:
-            raise PerfcapError(f"{out}: unknown output suffix {out.suffix or '(none)'!r} (known: "
-                               f"{', '.join(SUFFIX_FORMATS)}; or give --format)")
+            raise unknown_suffix(out, SUFFIX_FORMATS, "or give --format")
     if fmt not in FORMATS:
         raise PerfcapError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
     cues = cues if cues is not None else mouth_cues(curves.values, curves.fps)

@@ -41,7 +41,7 @@ from typing import Callable
 
 import numpy as np
 
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 from perfcap.speech import align as align_mod
 from perfcap.speech import audio as audio_mod
 from perfcap.speech import phonemes as ph
@@ -72,7 +72,7 @@ def find_lines(folder: str | os.PathLike) -> list[tuple[Path, Path | None]]:
     ``[(audio_path, text_path or None)]`` (None: no transcript beside the audio)."""
     d = Path(folder)
     if not d.is_dir():
-        raise PerfcapError(f"lines folder not found: {d}")
+        raise no_such(d, "folder", hint="the lines: audio files with same-named .txt transcripts")
     out = []
     for p in sorted(d.rglob("*")):
         if p.is_file() and p.suffix.lower() in AUDIO_SUFFIXES and not p.name.startswith("."):
@@ -88,7 +88,7 @@ def read_transcript(path: Path) -> str:
     try:
         text = " ".join(path.read_text(encoding="utf-8", errors="replace").split())
     except OSError as e:
-        raise PerfcapError(f"transcript not readable ({e.strerror})") from None
+        raise PerfcapError(f"{path}: transcript not readable ({e.strerror})") from None
     if not any(c.isalnum() for c in text):
         raise PerfcapError(f"empty transcript {path.name}")
     return text
@@ -263,7 +263,7 @@ def _load_cache(path: Path) -> dict[str, dict]:
 
 
 def _save_cache(path: Path, entries: dict[str, dict]) -> None:
-    from perfcap.anim.io import atomic_path
+    from perfcap.speech.data import write_packed
 
     utts, meta = [], []
     for f, e in entries.items():
@@ -272,13 +272,7 @@ def _save_cache(path: Path, entries: dict[str, dict]) -> None:
             utts.append(e["utt"])
         else:
             meta.append({"file": f, "key": e["key"], "reason": e["reason"]})
-    a = [u["audio"] for u in utts] or [np.zeros(0, np.int16)]
-    c = [u["curves"] for u in utts] or [np.zeros((0, 23), np.float16)]
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:  # a file object: np.savez would add .npz to a path
-            np.savez(fh, audio=np.concatenate(a), audio_off=np.cumsum([0] + [len(x) for x in a]),
-                     curves=np.concatenate(c), curve_off=np.cumsum([0] + [len(x) for x in c]),
-                     meta=np.array(json.dumps(meta, ensure_ascii=False)))
+    write_packed(path, [u["audio"] for u in utts], [u["curves"] for u in utts], meta)
 
 
 def warn_stderr(file: str, reason: str) -> None:
@@ -395,7 +389,7 @@ def finetune(lines: str | os.PathLike, out: str | os.PathLike, base_model: str |
 
     out = Path(out)
     if resume and not (out / "ckpt.pt").is_file():
-        raise PerfcapError(f"nothing to resume: {out / 'ckpt.pt'} not found")
+        raise no_such(out / "ckpt.pt", hint="nothing to resume")
     if steps < 1:
         raise PerfcapError(f"--steps must be at least 1 (got {steps})")
     model, base_path = load_base(base_model)

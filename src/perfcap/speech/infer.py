@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -22,7 +23,7 @@ from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 from perfcap.anim import filters
 from perfcap.anim.curves import Curves
 from perfcap.config import REPO_ROOT
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 from perfcap.speech.controls import CONTROLS
 from perfcap.speech.features import FPS, HOP, SR, mfcc
 from perfcap.speech.model import UNet1D, load
@@ -35,11 +36,8 @@ def load_model(path: str | Path | None = None) -> UNet1D:
     """A fresh copy of a speech model (the shipped one by default); one clear error for a missing or foreign file."""
     p = Path(path) if path else DEFAULT_MODEL
     if not p.is_file():
-        raise PerfcapError(f"speech model not found: {p} (train one with `perfcap speech train`)")
-    try:
-        m, _ = load(p)
-    except Exception as e:  # corrupt or foreign file
-        raise PerfcapError(f"{p}: not a perfcap speech model ({type(e).__name__}: {str(e)[:100]})") from None
+        raise no_such(p, hint="a speech model: train one with `perfcap speech train`")
+    m, _ = load(p)  # a corrupt or foreign file: one PerfcapError naming it
     return m
 
 
@@ -49,24 +47,39 @@ def get_model(path: str | None = None) -> UNet1D:
     return load_model(path)
 
 
+CTX = 16  # feature frames of context each side of a chunk: the STFT's half window and the delta windows
+
+
+def _features(seg: np.ndarray, a0: int, g0: int, g1: int) -> np.ndarray:
+    """Features of frames ``[g0, g1)`` from the samples ``seg`` that start at sample ``a0`` (a multiple of
+    :data:`HOP`) and hold :data:`CTX` frames of context each side, or reach the file's ends."""
+    return mfcc(seg)[g0 - a0 // HOP:g1 - a0 // HOP]
+
+
 def features_streamed(audio: np.ndarray) -> np.ndarray:
     """:func:`perfcap.speech.features.mfcc` of a long ``[samples]`` 16 kHz signal, in 60 s chunks."""
     n_frames = len(audio) // HOP + 1
     if len(audio) <= FEATURE_CHUNK:
         return mfcc(audio)
     out = np.empty((n_frames, 39), np.float32)
-    ctx = 16  # frames of context (STFT half window + delta windows)
     per = FEATURE_CHUNK // HOP
     for f0 in range(0, n_frames, per):
         f1 = min(n_frames, f0 + per)
-        a0 = max(0, (f0 - ctx) * HOP)
-        a1 = min(len(audio), (f1 + ctx) * HOP)
-        seg = audio[a0:a1]
-        # pad the chunk start so frame k of the chunk is centred at a0 + k*HOP
-        fs = mfcc(seg)
-        off = f0 - a0 // HOP
-        out[f0:f1] = fs[off:off + (f1 - f0)]
+        a0, a1 = max(0, (f0 - CTX) * HOP), min(len(audio), (f1 + CTX) * HOP)
+        out[f0:f1] = _features(audio[a0:a1], a0, f0, f1)
     return out
+
+
+def _window(model: UNet1D, x, c0: int, c1: int, g0: int, bf16: bool) -> np.ndarray:
+    """The U-Net over the features ``x`` of frames ``g0..``, kept for frames ``[c0, c1)``."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        y = model(torch.as_tensor(x)[None])[0].float().numpy()
+    return y[c0 - g0:c1 - g0]
+
+
+def _grid(model: UNet1D, chunk_frames: int, margin: int) -> tuple[int, int]:
+    s = model.stride  # windows start on multiples of the stride, so chunked equals whole
+    return (chunk_frames + s - 1) // s * s, (margin + s - 1) // s * s
 
 
 @torch.no_grad()
@@ -74,18 +87,85 @@ def predict(feats: np.ndarray, model: UNet1D, chunk_frames: int = 6000, margin: 
             bf16: bool = False) -> np.ndarray:
     """U-Net curves ``[frames, N_CONTROLS]`` at 100 Hz from features ``[frames, 39]``, chunked."""
     T = len(feats)
-    s = model.stride
-    margin = (margin + s - 1) // s * s
-    chunk_frames = (chunk_frames + s - 1) // s * s
+    chunk_frames, margin = _grid(model, chunk_frames, margin)
     out = np.empty((T, model.cfg.n_out), np.float32)
-    x = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32))
+    x = np.ascontiguousarray(feats, dtype=np.float32)
     for c0 in range(0, T, chunk_frames):
         c1 = min(T, c0 + chunk_frames)
         a0, a1 = max(0, c0 - margin), min(T, c1 + margin)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            y = model(x[a0:a1][None])[0].float().numpy()
-        out[c0:c1] = y[c0 - a0:c0 - a0 + (c1 - c0)]
+        out[c0:c1] = _window(model, x[a0:a1], c0, c1, a0, bf16)
     return out
+
+
+@torch.no_grad()
+def predict_stream(blocks: Iterable[np.ndarray], model: UNet1D, chunk_frames: int = 6000, margin: int = 256,
+                   bf16: bool = False, progress: Callable[[float], None] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict` of :func:`features_streamed`, from consecutive blocks of 16 kHz audio ``[samples]``,
+    holding only one chunk of audio and its features at a time; the same curves, frame for frame.
+
+    Returns the curves ``[frames, N_CONTROLS]`` at 100 Hz and the energy of each 160-sample block of the
+    audio (:func:`block_energy`, for the gate). ``progress(seconds)`` is told each chunk's audio seconds.
+    """
+    chunk_frames, margin = _grid(model, chunk_frames, margin)
+    buf, buf0, n = np.zeros(0, np.float32), 0, 0  # the audio kept: samples buf0 .. n
+    energy, f0 = [], 0
+    out = np.zeros((0, model.cfg.n_out), np.float32)  # grown by half when full: no list of chunks to join
+
+    def run(final: bool) -> None:
+        nonlocal buf, buf0, f0, out
+        T = n // HOP + 1
+        while f0 < T:
+            f1, g0 = min(T, f0 + chunk_frames), max(0, f0 - margin)
+            g1 = min(T, f1 + margin)
+            if not final and (f1 + margin + CTX) * HOP > n:
+                return  # wait for the audio of this chunk's right context
+            a0, a1 = max(0, (g0 - CTX) * HOP), min(n, (g1 + CTX) * HOP)
+            if f1 > len(out):
+                out = np.concatenate([out, np.zeros((max(f1 - len(out), len(out) // 2), out.shape[1]), np.float32)])
+            out[f0:f1] = _window(model, _features(buf[a0 - buf0:a1 - buf0], a0, g0, g1), f0, f1, g0, bf16)
+            if progress:
+                progress((min(f1 * HOP, n) - min(f0 * HOP, n)) / SR)
+            f0 = f1
+            keep = max(0, (f0 - margin - CTX) * HOP)  # what the next chunk reads from
+            buf, buf0 = buf[keep - buf0:], keep
+
+    tail = np.zeros(0, np.float32)
+    for b in blocks:
+        b = np.asarray(b, np.float32)
+        whole = np.concatenate([tail, b])
+        k = len(whole) // HOP * HOP
+        energy.append(block_energy(whole[:k]))
+        tail = whole[k:]
+        buf = np.concatenate([buf, b])
+        n += len(b)
+        run(final=False)
+    if n == 0:
+        raise PerfcapError("no audio samples")
+    energy.append(block_energy(tail))
+    run(final=True)
+    return out[:f0], np.concatenate(energy)
+
+
+def block_energy(audio: np.ndarray) -> np.ndarray:
+    """Sum of squares of each 160-sample block of ``[samples]`` (the last, partial one zero-padded)."""
+    a = np.asarray(audio, np.float32)
+    nb = (len(a) + HOP - 1) // HOP
+    e = np.zeros(nb, np.float64)
+    step = HOP * 4096
+    for s0 in range(0, len(a), step):
+        seg = a[s0:s0 + step]
+        seg = np.concatenate([seg, np.zeros((-len(seg)) % HOP, np.float32)])
+        e[s0 // HOP:s0 // HOP + len(seg) // HOP] = (seg.reshape(-1, HOP).astype(np.float64) ** 2).sum(1)
+    return e
+
+
+def _db_of(energy: np.ndarray, n_frames: int) -> np.ndarray:
+    nb = len(energy)
+    blocks = np.concatenate([energy, [0.0]])
+    k = np.arange(n_frames)
+    e = (blocks[np.clip(k - 1, 0, nb)] * (k > 0) + blocks[np.clip(k, 0, nb)]) / (2 * HOP)
+    return 10 * np.log10(e + 1e-12)
 
 
 def frame_db(audio: np.ndarray, n_frames: int) -> np.ndarray:
@@ -93,41 +173,60 @@ def frame_db(audio: np.ndarray, n_frames: int) -> np.ndarray:
 
     Computed per 160-sample block, so memory stays at one float per block.
     """
-    a = np.asarray(audio)
-    nb = (len(a) + HOP - 1) // HOP
-    blocks = np.zeros(nb + 1, np.float64)
-    step = HOP * 4096
-    for s0 in range(0, len(a), step):
-        seg = a[s0:s0 + step].astype(np.float32)
-        pad = (-len(seg)) % HOP
-        if pad:
-            seg = np.concatenate([seg, np.zeros(pad, np.float32)])
-        blocks[s0 // HOP:s0 // HOP + len(seg) // HOP] = (seg.reshape(-1, HOP) ** 2).sum(1)
-    k = np.arange(n_frames)
-    e = (blocks[np.clip(k - 1, 0, nb)] * (k > 0) + blocks[np.clip(k, 0, nb)]) / (2 * HOP)
-    return 10 * np.log10(e + 1e-12)
+    return _db_of(block_energy(audio), n_frames)
+
+
+def _gate(curves: np.ndarray, db: np.ndarray, gate_db: float, hold_frames: int = 8, out=None) -> np.ndarray:
+    loud = maximum_filter1d((db > gate_db).astype(np.float32), 2 * hold_frames + 1)
+    w = np.clip(gaussian_filter1d(loud, 2.0), 0, 1)[:, None]
+    return np.multiply(curves, w, out=out)
 
 
 def gate(curves: np.ndarray, audio: np.ndarray, gate_db: float = -60.0, hold_frames: int = 8) -> np.ndarray:
     """Noise gate: frames whose neighbourhood (``hold_frames``) is below ``gate_db`` dBFS go to rest."""
-    db = frame_db(audio, len(curves))
-    loud = maximum_filter1d((db > gate_db).astype(float), 2 * hold_frames + 1)
-    w = np.clip(gaussian_filter1d(loud, 2.0), 0, 1)[:, None]
-    return curves * w
+    return _gate(curves, frame_db(audio, len(curves)), gate_db, hold_frames)
 
 
-def animate(audio: np.ndarray, model: UNet1D | None = None, fps: float = 30.0, sharpen: float = 0.0,
-            sharpen_width: float = 2.0, smooth: float = 0.0, gate_db: float = -60.0,
-            bf16: bool = False) -> Curves:
-    """Curves at ``fps`` from mono 16 kHz ``audio`` ``[samples]`` (the shipped model by default)."""
-    if len(audio) == 0:
-        raise PerfcapError("no audio samples")
+def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = None, fps: float = 30.0,
+            sharpen: float = 0.0, sharpen_width: float = 2.0, smooth: float = 0.0, gate_db: float = -60.0,
+            bf16: bool = False, progress: Callable[[float], None] | None = None) -> Curves:
+    """Curves at ``fps`` from mono 16 kHz audio: one array ``[samples]``, or consecutive blocks of it
+    (:func:`perfcap.speech.audio.stream`: a file of any length in bounded memory). The shipped model by
+    default. Memory beyond one chunk of audio: the curves at 100 Hz and one float per 10 ms."""
     model = model or get_model()
-    feats = features_streamed(audio)
-    c = predict(feats, model, bf16=bf16)
+    if isinstance(audio, np.ndarray):
+        if len(audio) == 0:
+            raise PerfcapError("no audio samples")
+        audio = [audio]
+    c, energy = predict_stream(audio, model, bf16=bf16, progress=progress)
     if gate_db is not None and gate_db > -200:
-        c = gate(c, audio, gate_db)
+        c = _gate(c, _db_of(energy, len(c)), gate_db, out=c)  # in place: hours of curves are not copied
     return postprocess(c, FPS, fps, sharpen, sharpen_width, smooth)
+
+
+def animate_file(path: str | Path, model: UNet1D | None = None, fps: float = 30.0, sharpen: float = 0.0,
+                 sharpen_width: float = 2.0, smooth: float = 0.0, gate_db: float = -60.0, bf16: bool = False,
+                 progress: bool = False) -> Curves:
+    """:func:`animate` of an audio file read block by block (:func:`perfcap.speech.audio.stream`), so an
+    hours-long file runs in bounded memory; ``progress``: a bar with the ETA on stderr, in audio seconds.
+    What ``perfcap speech animate`` runs."""
+    import sys
+
+    from tqdm import tqdm
+
+    from perfcap.speech import audio as audio_mod
+
+    import itertools
+
+    blocks = audio_mod.stream(path)
+    blocks = itertools.chain([next(blocks)], blocks)  # a file that cannot be read fails before the bar shows
+    total = audio_mod.duration_s(path)
+    fmt = "{l_bar}{bar}| {n:.0f}/{total:.0f} s of audio [{elapsed}<{remaining}]" if total else None
+    with tqdm(total=total, unit="s", desc="speech animate", file=sys.stderr, disable=not progress,
+              bar_format=fmt) as bar:
+        # the header's length and the resampled samples may differ by a few: the bar stops at its total
+        return animate(blocks, model, fps, sharpen, sharpen_width, smooth, gate_db, bf16,
+                       progress=lambda s: bar.update(min(s, bar.total - bar.n) if bar.total else s))
 
 
 def postprocess(c100: np.ndarray, src_fps: float, fps: float, sharpen: float = 0.0, sharpen_width: float = 2.0,
@@ -135,11 +234,11 @@ def postprocess(c100: np.ndarray, src_fps: float, fps: float, sharpen: float = 0
     """Resample ``[frames, C]`` curves from ``src_fps`` to ``fps`` (anti-aliased), smooth, sharpen, clip."""
     if fps <= 0:
         raise PerfcapError(f"fps must be positive (got {fps})")
-    c = np.asarray(c100, np.float64)
+    c = np.asarray(c100, np.float32)  # float32 all through: hours of curves at 100 Hz stay small
     if fps < src_fps:
         c = gaussian_filter1d(c, 0.35 * src_fps / fps, axis=0, mode="nearest")
     curves = Curves(names or CONTROLS, c, src_fps).resample(fps)
-    v = curves.values.astype(np.float64)
+    v = curves.values
     if smooth > 0:
         v = filters.smooth(v, smooth)
     if sharpen != 0:

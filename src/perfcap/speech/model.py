@@ -138,17 +138,29 @@ def save(model: UNet1D, path, extra: dict | None = None, half: bool = True) -> N
     sd = {k: (v.half() if half and v.is_floating_point() and k not in ("mean", "std") else v)
           for k, v in model.state_dict().items()}
     cfg = asdict(model.cfg)
-    torch.save({"config": cfg, "state_dict": sd, "extra": extra or {}}, path)
+    from perfcap.anim.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save({"config": cfg, "state_dict": sd, "extra": extra or {}}, tmp)
 
 
 def load(path, map_location: str = "cpu") -> tuple[UNet1D, dict]:
     """Load a model saved by :func:`save` (weights cast back to fp32), eval mode.
 
-    ``weights_only``: the file holds tensors and plain data only, so nothing in it can run code on load."""
-    ck = torch.load(path, map_location=map_location, weights_only=True)
-    cfg = dict(ck["config"])
-    cfg["widths"] = tuple(cfg["widths"])
-    m = UNet1D(UNetConfig(**cfg))
-    m.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()})
-    m.eval()
-    return m, ck.get("extra", {})
+    ``weights_only``: the file holds tensors and plain data only, so nothing in it can run code on load;
+    a damaged or foreign file is one :class:`~perfcap.errors.PerfcapError` (:mod:`perfcap.modelfile`)."""
+    from pathlib import Path
+
+    from perfcap.errors import PerfcapError
+    from perfcap.modelfile import build_model, config_from, load_checkpoint
+
+    p, what = Path(path), "a perfcap speech model"
+    ck = load_checkpoint(p, what)
+    cfg = config_from(UNetConfig, ck.get("config"), p, what)
+    if cfg.norm not in ("global", "cmvn", "both") or not 0 <= cfg.dropout < 1 or min(cfg.widths) < 1 \
+            or cfg.kernel < 1 or cfg.fold < 1 or cfg.norm_window < 1:
+        raise PerfcapError(f"{p}: not {what} (config out of range: {cfg})")
+    extra = ck.get("extra", {})
+    if not isinstance(extra, dict):
+        raise PerfcapError(f"{p}: not {what} (extra is not a table)")
+    return build_model(lambda: UNet1D(cfg), ck.get("state_dict"), p, what), extra

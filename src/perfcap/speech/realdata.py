@@ -14,7 +14,7 @@ the real-voice test clips.
 Cache layout: shards beside the synthetic ``shard_NNNN.npz`` of a cache folder, with their own names so they
 never collide: ``{train,val,test}/shard_fsdd_NNNN.npz``, ``{train,val,test}/shard_piper_NNNN.npz`` and
 ``test/shard_real_0000.npz`` (:func:`perfcap.speech.data.write_shard` format; existing shards are kept, so
-:func:`generate_real` resumes). ``perfcap speech generate-data --out DATA`` (``--real``, the default) runs it.
+:func:`generate_real` resumes). ``perfcap speech generate-data -o DATA`` (``--real``, the default) runs it.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from perfcap.config import shared_path
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 from perfcap.speech import audio as audio_mod
 from perfcap.speech import data
 from perfcap.speech import phonemes as ph
@@ -337,7 +337,7 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
 
     out = Path(out)
     if not out.is_dir():
-        raise PerfcapError(f"cache folder not found: {out} (run `perfcap speech generate-data --out {out}` first)")
+        raise no_such(out, "folder", f"a data cache: run `perfcap speech generate-data -o {out}` first")
     stats: dict = {}
     for split, n_piper in (("train", n_piper_train), ("val", n_piper_val), ("test", n_piper_test)):
         folder = out / split

@@ -33,7 +33,8 @@ import numpy as np
 import torch
 from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 
-from perfcap.errors import PerfcapError
+from perfcap.anim.io import atomic_path, write_text_atomic
+from perfcap.errors import PerfcapError, no_such
 from perfcap.speech import data as data_mod
 from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, lip_aperture
 from perfcap.speech.evaluate import closure_counts, kind_of, pearson, phones_of
@@ -362,7 +363,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     ck_path = out / "ckpt.pt"
     if resume:
         if not ck_path.exists():
-            raise PerfcapError(f"nothing to resume: {ck_path} not found")
+            raise no_such(ck_path, hint="nothing to resume")
         ck = torch.load(ck_path, weights_only=True)  # tensors and plain data only
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
@@ -375,10 +376,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
         return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * (s - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
 
     def checkpoint() -> None:
-        tmp = ck_path.with_suffix(".tmp")
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best,
-                    "history": history, "rng": rng.bit_generator.state, "config": asdict(cfg)}, tmp)
-        tmp.replace(ck_path)
+        with atomic_path(ck_path) as tmp:
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best,
+                        "history": history, "rng": rng.bit_generator.state, "config": asdict(cfg)}, tmp)
 
     model.train()
     t0 = time.time()
@@ -413,5 +413,5 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
             checkpoint()
     bar.close()
     save(model, out / "last.pt", extra={"step": step, "train_config": asdict(cfg), "controls": CONTROLS})
-    (out / "history.json").write_text(json.dumps(history, indent=1))
+    write_text_atomic(out / "history.json", json.dumps(history, indent=1))
     return out / "best.pt"

@@ -1,0 +1,1 @@
+"""Test helpers shipped with the package (need the ``dev`` extra: pytest, hypothesis)."""
