@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from perfcap.anim.io import atomic_path
-from perfcap.errors import PerfcapError
+from perfcap.errors import PerfcapError, no_such
 
 _UNIT_TO_CM = {"mm": 0.1, "millimeter": 0.1, "millimeters": 0.1, "cm": 1.0, "centimeter": 1.0,
                "centimeters": 1.0, "m": 100.0, "meter": 100.0, "meters": 100.0}
@@ -141,8 +141,9 @@ class _C3dLayout:
     ezc3d_unsafe: str
 
 
-def _c3d_layout(path: Path, raw: bytes) -> _C3dLayout:
-    """Parse and check a C3D file's header and parameter section against the file's size.
+def _c3d_layout(path: Path, raw: bytes, size: int) -> _C3dLayout:
+    """Parse and check a C3D file's header and parameter section (``raw``, the bytes before its frames)
+    against the file's ``size`` in bytes.
 
     ezc3d trusts these bytes: a damaged one (``POINT:USED`` stored as text, a description length of
     -1, a parameter of 255 dimensions) crashes the process, so the section is walked here, in Python,
@@ -193,10 +194,10 @@ def _c3d_layout(path: Path, raw: bytes) -> _C3dLayout:
              for k in ("ANALOG:RATE", "POINT:RATE")]
     if not unsafe and rates[0] is not None and rates[0] != 0:
         per_frame = rates[0] / rates[1] if rates[1] else math.inf
-        if not (np.isfinite(per_frame) and 0 < per_frame <= 65535 and frames * per_frame <= 4 * len(raw)):
+        if not (np.isfinite(per_frame) and 0 < per_frame <= 65535 and frames * per_frame <= 4 * size):
             unsafe = f"ANALOG:RATE {rates[0]:g} Hz against POINT:RATE {rates[1]} Hz"
     data_start = (data_block - 1) * 512
-    if data_block < 1 or data_start > len(raw):
+    if data_block < 1 or data_start > size:
         raise PerfcapError(f"{path}: not a readable C3D file (data section at block {data_block} is outside "
                            "the file)")
     return _C3dLayout(processor, frames, data_start, (4 * points + analog) * value_bytes, unsafe)
@@ -296,21 +297,35 @@ def _read_c3dpkg(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, str, fl
     return labels, arr[..., :3], arr[..., 3], units, rate
 
 
+def _c3d_head(p: Path) -> tuple[bytes, _C3dLayout]:
+    """A C3D file's header and parameter section (everything before its frames, never the frames) and
+    what they say (:func:`_c3d_layout`); a file whose frames are not all there is refused."""
+    try:
+        size = p.stat().st_size
+        with open(p, "rb") as h:
+            head = h.read(512)
+            if len(head) < 512 or head[1] != 0x50:
+                raise PerfcapError(f"{p}: not a C3D file (too short or no C3D header: byte 2 must be 0x50)")
+            h.seek(max(0, (head[0] - 1) * 512 + 3))
+            mips = h.read(1) == b"\x56"  # the parameter section's processor byte: 86 is MIPS, big-endian
+            data_block = struct.unpack_from(">H" if mips else "<H", head, 16)[0]
+            h.seek(0)
+            raw = h.read(max(512, (head[0] - 1) * 512 + 512 * 255, (data_block - 1) * 512))
+    except FileNotFoundError:
+        raise no_such(p) from None
+    except IsADirectoryError:
+        raise PerfcapError(f"{p}: is a folder, not a C3D file") from None
+    layout = _c3d_layout(p, raw, size)
+    present = (size - layout.data_start) // layout.frame_bytes if layout.frame_bytes else layout.frames
+    if present < layout.frames:
+        raise PerfcapError(f"{p}: truncated C3D file: {present} of {layout.frames} frames present")
+    return raw, layout
+
+
 def read_c3d(path: str | os.PathLike, up: str = "z") -> MarkerTake:
     """Read a C3D file's labelled points: cm, Y up (``up`` is the file's up axis, ``'z'`` for Vicon)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise PerfcapError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise PerfcapError(f"{path}: is a folder, not a C3D file") from None
-    if len(raw) < 512 or raw[1] != 0x50:
-        raise PerfcapError(f"{path}: not a C3D file (too short or no C3D header: byte 2 must be 0x50)")
-    layout = _c3d_layout(path, raw)
-    present = (len(raw) - layout.data_start) // layout.frame_bytes if layout.frame_bytes else layout.frames
-    if present < layout.frames:
-        raise PerfcapError(f"{path}: truncated C3D file: {present} of {layout.frames} frames present")
+    _, layout = _c3d_head(path)
     errors = []
     got = None
     # ezc3d refuses the MIPS (SGI) variant and crashes on a malformed parameter; the c3d package reads both
@@ -581,32 +596,13 @@ class C3dFrames(TakeFrames):
     @classmethod
     def open(cls, path: str | os.PathLike, layout, up: str = "z") -> "C3dFrames | None":
         p = Path(path)
-        try:
-            with open(p, "rb") as h:
-                head = h.read(512)
-                if len(head) < 512 or head[1] != 0x50:
-                    raise PerfcapError(f"{p}: not a C3D file (too short or no C3D header: byte 2 must be 0x50)")
-                h.seek(max(0, (head[0] - 1) * 512 + 3))
-                mips = h.read(1) == b"\x56"  # the parameter section's processor byte: 86 is MIPS, big-endian
-                data_block = struct.unpack_from(">H" if mips else "<H", head, 16)[0]
-                h.seek(0)
-                # the header and parameter section: everything before the frames, never the frames
-                raw = h.read(max(512, (head[0] - 1) * 512 + 512 * 255, (data_block - 1) * 512))
-        except FileNotFoundError:
-            raise PerfcapError(f"{p}: no such file") from None
-        except IsADirectoryError:
-            raise PerfcapError(f"{p}: is a folder, not a C3D file") from None
-        lay = _c3d_layout(p, raw)
+        raw, lay = _c3d_head(p)
         if lay.processor == "DEC":
             return None
         e = ">" if lay.processor == "MIPS" else "<"
         words = struct.unpack_from(e + "12H", raw, 0)
         points, analog = words[1], words[2]
         value_bytes = lay.frame_bytes // max(1, 4 * points + analog)
-        size = p.stat().st_size
-        present = (size - lay.data_start) // lay.frame_bytes if lay.frame_bytes else lay.frames
-        if present < lay.frames:
-            raise PerfcapError(f"{p}: truncated C3D file: {present} of {lay.frames} frames present")
         params, _ = _c3d_parameters(raw, (raw[0] - 1) * 512, e)
         labels = []
         for key in ("POINT:LABELS", "POINT:LABELS2", "POINT:LABELS3", "POINT:LABELS4"):
