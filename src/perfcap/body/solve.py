@@ -35,6 +35,7 @@ from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, no_such
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "body" / "solver.pt"
+OUTPUT_SUFFIXES = (".bvh", ".bvh.gz", ".glb", ".gltf")  # what solve(out=...) writes, by suffix
 
 
 @dataclass
@@ -714,21 +715,25 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
     bounded memory with ``keep=False``: the marker errors are kept as a histogram, :class:`ErrorStats`).
     ``config [M, K, 3]``: known marker offsets (evaluation's ``--known-config``; users have none);
     ``actor``: a calibrated actor (:mod:`perfcap.body.actor`); neither: the offsets are found on the take
-    (``cfg.calibrate``). ``out``: also write the BVH there, chunk by chunk and atomically (``.bvh.gz``
-    is gzipped); ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
-    file). Returns what was used, the marker reconstruction error and the solution.
+    (``cfg.calibrate``). ``out``: also write the solved take there, atomically, by suffix
+    (:data:`OUTPUT_SUFFIXES`): a BVH chunk by chunk (``.bvh.gz`` gzipped), glTF (:mod:`perfcap.anim.gltf`)
+    once solved; ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
+    BVH). Returns what was used, the marker reconstruction error and the solution.
     """
+    from perfcap.anim import gltf
     from perfcap.anim.io import atomic_path
 
     cfg = cfg or SolveConfig()
+    out = Path(out) if out is not None else None
+    whole = out is not None and out.suffix.lower() in gltf.SUFFIXES  # written from the whole solution
+    keep = keep or whole
     take = _check_take(solver, positions, missing)
     plan = plan_take(solver, take, rate_hz, cfg, config, actor)
     f = len(take)
     used, errs, chunks = 0, ErrorStats(), []
     with contextlib.ExitStack() as stack:
         writer = None
-        if out is not None:
-            out = Path(out)
+        if out is not None and not whole:
             tmp = stack.enter_context(atomic_path(out, inputs))
             fh = stack.enter_context(gzip.open(tmp, "wt", compresslevel=6) if out.suffix == ".gz" else open(tmp, "w"))
             writer = _BvhStream(fh, plan.skeleton, solver.root_joint, f, rate_hz)
@@ -744,4 +749,7 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
         cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
         sol = Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
                        rate_hz, cat("inliers"))
+    if whole:
+        gltf.write_skeleton(out, sol.skeleton, sol.local_rot, local_positions(sol.skeleton.offsets, sol.root_pos,
+                                                                              solver.root_joint), rate_hz, inputs)
     return SolveResult(f, used / (f * solver.layout.num_markers), errs, plan, cfg, sol)

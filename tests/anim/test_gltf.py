@@ -1,0 +1,88 @@
+"""glTF out, opened in the real client: Blender (bpy 5.0, its own environment .venv-blender made by
+scripts/setup.sh) imports what `perfcap body solve -o take.glb` writes, and reads the joints where the
+solve put them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from perfcap.body.c3d import MarkerTake, read_markers, write_markers
+from perfcap.cli.main import main
+from perfcap.config import REPO_ROOT, shared_path
+
+BLENDER_PY = REPO_ROOT / ".venv-blender" / "bin" / "python"
+READ_SCENE = Path(__file__).parents[1] / "blender" / "read_scene.py"
+
+
+def blender_read(path: Path, fps: float, frames: list[int]) -> dict:
+    """What Blender reads from ``path`` (tests/blender/read_scene.py): rate, bones, heads at ``frames``."""
+    assert BLENDER_PY.exists(), f"{BLENDER_PY} missing: run scripts/setup.sh (scripts/setup.d/blender.sh)"
+    r = subprocess.run([str(BLENDER_PY), str(READ_SCENE), str(path), str(fps), *map(str, frames)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(next(line[4:] for line in r.stdout.splitlines() if line.startswith("JSON")))
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    """A real 120 Hz capture (CMU 85_02, 2 s) solved by the CLI to .glb, .gltf and .bvh."""
+    t = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
+    d = tmp_path_factory.mktemp("gltf")
+    take = d / "take.npz"
+    write_markers(take, MarkerTake(t.names, t.positions[:240], t.missing[:240], t.rate_hz))
+    for suffix in ("glb", "gltf", "bvh"):
+        assert main(["body", "solve", str(take), "-o", str(d / f"take.{suffix}"), "--fp32"]) == 0
+    from perfcap.anim.bvh import read_bvh
+    from perfcap.anim.skeleton import fk
+
+    bvh = read_bvh(d / "take.bvh")  # the same solve's joints, through the format already trusted
+    rot, pos = bvh.local_pose()
+    return d, bvh, fk(rot, pos, bvh.skeleton.parents)[1]  # [F, J, 3] cm, Y up
+
+
+@pytest.mark.parametrize("suffix", ["glb", "gltf"])
+def test_blender_reads_the_solved_joints(solved, suffix):
+    d, bvh, world = solved
+    frames = [0, 117, len(world) - 1]
+    got = blender_read(d / f"take.{suffix}", 120.0, frames)
+    assert got["fps"] == 120.0
+    assert got["action_range"] == [0.0, len(world) - 1.0]  # glTF time 0 is frame 0, one key per frame
+    assert got["bones"] == list(bvh.skeleton.names)
+    for f in frames:
+        heads = np.array([got["heads"][str(f)][n] for n in bvh.skeleton.names])  # m, Blender Z up
+        ours = world[f] * 0.01
+        ours = np.stack([ours[:, 0], -ours[:, 2], ours[:, 1]], axis=-1)  # Y up -> Blender's Z up
+        assert np.abs(heads - ours).max() < 1e-3, f  # within 1 mm at every joint
+
+
+def test_gltf_times_are_frames_over_the_rate(solved):
+    import pygltflib
+
+    d, _, world = solved
+    g = pygltflib.GLTF2.load(str(d / "take.glb"))
+    acc = g.accessors[g.animations[0].samplers[0].input]
+    assert acc.count == len(world) and acc.min == [0.0] and acc.max[0] == pytest.approx((len(world) - 1) / 120.0)
+
+
+def test_unknown_output_suffix_lists_the_writers(solved, capsys):
+    d, _, _ = solved
+    assert main(["body", "solve", str(d / "take.npz"), "-o", str(d / "take.fbx2")]) == 2
+    err = capsys.readouterr().err
+    assert ".glb" in err and ".bvh" in err and not (d / "take.fbx2").exists()
+
+
+@pytest.mark.parametrize("suffix", ["glb", "gltf"])
+def test_khronos_validator_finds_nothing(solved, suffix):
+    d, _, _ = solved
+    tool = REPO_ROOT / "tools" / "gltf"
+    assert (tool / "node_modules" / "gltf-validator").exists(), "run scripts/setup.sh (scripts/setup.d/gltf.sh)"
+    r = subprocess.run(["node", str(tool / "validate.mjs"), str(d / f"take.{suffix}")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    issues = json.loads(r.stdout)["issues"]
+    assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]
