@@ -35,7 +35,7 @@ from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, no_such
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "body" / "solver.pt"
-OUTPUT_SUFFIXES = (".bvh", ".bvh.gz", ".glb", ".gltf")  # what solve(out=...) writes, by suffix
+OUTPUT_SUFFIXES = (".bvh", ".bvh.gz", ".glb", ".gltf", ".usd", ".usda", ".usdc")  # solve(out=...), by suffix
 
 
 @dataclass
@@ -716,24 +716,25 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
     ``config [M, K, 3]``: known marker offsets (evaluation's ``--known-config``; users have none);
     ``actor``: a calibrated actor (:mod:`perfcap.body.actor`); neither: the offsets are found on the take
     (``cfg.calibrate``). ``out``: also write the solved take there, atomically, by suffix
-    (:data:`OUTPUT_SUFFIXES`): a BVH chunk by chunk (``.bvh.gz`` gzipped), glTF (:mod:`perfcap.anim.gltf`)
-    once solved; ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
+    (:data:`OUTPUT_SUFFIXES`): a BVH chunk by chunk (``.bvh.gz`` gzipped); glTF (:mod:`perfcap.anim.gltf`)
+    or USD (:mod:`perfcap.anim.usd`) once solved; ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
     BVH). Returns what was used, the marker reconstruction error and the solution.
     """
-    from perfcap.anim import gltf
+    from perfcap.anim import gltf, usd
     from perfcap.anim.io import atomic_path
 
     cfg = cfg or SolveConfig()
     out = Path(out) if out is not None else None
-    whole = out is not None and out.suffix.lower() in gltf.SUFFIXES  # written from the whole solution
-    keep = keep or whole
+    writer_of = {**{s: gltf.write_skeleton for s in gltf.SUFFIXES}, **{s: usd.write_skeleton for s in usd.SUFFIXES}}
+    whole = writer_of.get(out.suffix.lower()) if out is not None else None  # written from the whole solution
+    keep = keep or whole is not None
     take = _check_take(solver, positions, missing)
     plan = plan_take(solver, take, rate_hz, cfg, config, actor)
     f = len(take)
     used, errs, chunks = 0, ErrorStats(), []
     with contextlib.ExitStack() as stack:
         writer = None
-        if out is not None and not whole:
+        if out is not None and whole is None:
             tmp = stack.enter_context(atomic_path(out, inputs))
             fh = stack.enter_context(gzip.open(tmp, "wt", compresslevel=6) if out.suffix == ".gz" else open(tmp, "w"))
             writer = _BvhStream(fh, plan.skeleton, solver.root_joint, f, rate_hz)
@@ -749,7 +750,7 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
         cat = lambda name: np.concatenate([getattr(c, name) for c in chunks])  # noqa: E731
         sol = Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
                        rate_hz, cat("inliers"))
-    if whole:
-        gltf.write_skeleton(out, sol.skeleton, sol.local_rot, local_positions(sol.skeleton.offsets, sol.root_pos,
-                                                                              solver.root_joint), rate_hz, inputs)
+    if whole is not None:
+        whole(out, sol.skeleton, sol.local_rot, local_positions(sol.skeleton.offsets, sol.root_pos, solver.root_joint),
+              rate_hz, inputs)
     return SolveResult(f, used / (f * solver.layout.num_markers), errs, plan, cfg, sol)

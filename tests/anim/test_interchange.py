@@ -1,6 +1,6 @@
-"""glTF out, opened in the real client: Blender (bpy 5.0, its own environment .venv-blender made by
-scripts/setup.sh) imports what `perfcap body solve -o take.glb` writes, and reads the joints where the
-solve put them."""
+"""glTF and USD out, opened in the real client: Blender (bpy 5.0, its own environment .venv-blender made
+by scripts/setup.sh) imports what `perfcap body solve -o take.glb|.usda|...` writes and reads the joints
+where the solve put them; the Khronos validator and pxr.UsdValidation check the files."""
 
 from __future__ import annotations
 
@@ -30,12 +30,12 @@ def blender_read(path: Path, fps: float, frames: list[int]) -> dict:
 
 @pytest.fixture(scope="module")
 def solved(tmp_path_factory):
-    """A real 120 Hz capture (CMU 85_02, 2 s) solved by the CLI to .glb, .gltf and .bvh."""
+    """A real 120 Hz capture (CMU 85_02, 2 s) solved by the CLI to glTF, USD and BVH."""
     t = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
     d = tmp_path_factory.mktemp("gltf")
     take = d / "take.npz"
     write_markers(take, MarkerTake(t.names, t.positions[:240], t.missing[:240], t.rate_hz))
-    for suffix in ("glb", "gltf", "bvh"):
+    for suffix in ("glb", "gltf", "usda", "usdc", "bvh"):
         assert main(["body", "solve", str(take), "-o", str(d / f"take.{suffix}"), "--fp32"]) == 0
     from perfcap.anim.bvh import read_bvh
     from perfcap.anim.skeleton import fk
@@ -45,18 +45,18 @@ def solved(tmp_path_factory):
     return d, bvh, fk(rot, pos, bvh.skeleton.parents)[1]  # [F, J, 3] cm, Y up
 
 
-@pytest.mark.parametrize("suffix", ["glb", "gltf"])
+@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc"])
 def test_blender_reads_the_solved_joints(solved, suffix):
     d, bvh, world = solved
     frames = [0, 117, len(world) - 1]
     got = blender_read(d / f"take.{suffix}", 120.0, frames)
     assert got["fps"] == 120.0
-    assert got["action_range"] == [0.0, len(world) - 1.0]  # glTF time 0 is frame 0, one key per frame
+    assert got["action_range"] == [0.0, len(world) - 1.0]  # glTF time 0 / USD time code 0 is frame 0
     assert got["bones"] == list(bvh.skeleton.names)
     for f in frames:
         heads = np.array([got["heads"][str(f)][n] for n in bvh.skeleton.names])  # m, Blender Z up
         ours = world[f] * 0.01
-        ours = np.stack([ours[:, 0], -ours[:, 2], ours[:, 1]], axis=-1)  # Y up -> Blender's Z up
+        ours = np.stack([ours[:, 0], -ours[:, 2], ours[:, 1]], axis=-1)  # Y up -> Blender's Z up (both importers)
         assert np.abs(heads - ours).max() < 1e-3, f  # within 1 mm at every joint
 
 
@@ -86,3 +86,27 @@ def test_khronos_validator_finds_nothing(solved, suffix):
     assert r.returncode == 0, r.stderr
     issues = json.loads(r.stdout)["issues"]
     assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]
+
+
+@pytest.mark.parametrize("suffix", ["usda", "usdc"])
+def test_usd_passes_the_validators_and_usdskel_poses_it(solved, suffix):
+    from pxr import Usd, UsdSkel, UsdValidation
+
+    d, bvh, world = solved
+    stage = Usd.Stage.Open(str(d / f"take.{suffix}"))
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    assert len(validators) >= 20
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    assert [e.GetMessage() for e in errors] == []
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode(), stage.GetTimeCodesPerSecond()) == (0, len(world) - 1, 120)
+    query = UsdSkel.Cache().GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/take/skeleton")))
+    for f in (0, 117, len(world) - 1):
+        got = np.array([list(m.ExtractTranslation()) for m in query.ComputeJointSkelTransforms(f)])
+        assert np.abs(got - world[f]).max() < 0.1  # cm: within 1 mm
+
+
+def test_cli_and_library_know_the_same_writers():
+    from perfcap.body.solve import OUTPUT_SUFFIXES
+    from perfcap.cli.body import SOLVED_SUFFIXES
+
+    assert set(SOLVED_SUFFIXES) == set(OUTPUT_SUFFIXES)
