@@ -35,7 +35,7 @@ def solved(tmp_path_factory):
     d = tmp_path_factory.mktemp("gltf")
     take = d / "take.npz"
     write_markers(take, MarkerTake(t.names, t.positions[:240], t.missing[:240], t.rate_hz))
-    for suffix in ("glb", "gltf", "usda", "usdc", "bvh"):
+    for suffix in ("glb", "gltf", "usda", "usdc", "fbx", "bvh"):
         assert main(["body", "solve", str(take), "-o", str(d / f"take.{suffix}"), "--fp32"]) == 0
     from perfcap.anim.bvh import read_bvh
     from perfcap.anim.skeleton import fk
@@ -45,7 +45,7 @@ def solved(tmp_path_factory):
     return d, bvh, fk(rot, pos, bvh.skeleton.parents)[1]  # [F, J, 3] cm, Y up
 
 
-@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc"])
+@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc", "fbx"])
 def test_blender_reads_the_solved_joints(solved, suffix):
     d, bvh, world = solved
     frames = [0, 117, len(world) - 1]

@@ -20,7 +20,7 @@ elif low.endswith(".bvh"):
 elif low.endswith((".usd", ".usda", ".usdc")):
     bpy.ops.wm.usd_import(filepath=path)
 elif low.endswith(".fbx"):
-    bpy.ops.import_scene.fbx(filepath=path)
+    bpy.ops.import_scene.fbx(filepath=path, anim_offset=0.0)  # FBX time 0 on frame 0 (the importer defaults to 1)
 arm = next(o for o in scene.objects if o.type == "ARMATURE")
 act = arm.animation_data.action if arm.animation_data else None
 out = {"fps": scene.render.fps / scene.render.fps_base, "bones": [b.name for b in arm.data.bones],

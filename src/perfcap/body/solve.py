@@ -35,7 +35,7 @@ from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, no_such
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "body" / "solver.pt"
-OUTPUT_SUFFIXES = (".bvh", ".bvh.gz", ".glb", ".gltf", ".usd", ".usda", ".usdc")  # solve(out=...), by suffix
+OUTPUT_SUFFIXES = (".bvh", ".bvh.gz", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".fbx")  # solve(out=...), by suffix
 
 
 @dataclass
@@ -717,15 +717,15 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
     ``actor``: a calibrated actor (:mod:`perfcap.body.actor`); neither: the offsets are found on the take
     (``cfg.calibrate``). ``out``: also write the solved take there, atomically, by suffix
     (:data:`OUTPUT_SUFFIXES`): a BVH chunk by chunk (``.bvh.gz`` gzipped); glTF (:mod:`perfcap.anim.gltf`)
-    or USD (:mod:`perfcap.anim.usd`) once solved; ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
+    USD (:mod:`perfcap.anim.usd`) or FBX (:mod:`perfcap.anim.fbx`, through Blender) once solved; ``keep``: keep the whole solution in memory (``False`` for hour-long takes written to a
     BVH). Returns what was used, the marker reconstruction error and the solution.
     """
-    from perfcap.anim import gltf, usd
+    from perfcap.anim import fbx, gltf, usd
     from perfcap.anim.io import atomic_path
 
     cfg = cfg or SolveConfig()
     out = Path(out) if out is not None else None
-    writer_of = {**{s: gltf.write_skeleton for s in gltf.SUFFIXES}, **{s: usd.write_skeleton for s in usd.SUFFIXES}}
+    writer_of = {s: m.write_skeleton for m in (gltf, usd, fbx) for s in m.SUFFIXES}
     whole = writer_of.get(out.suffix.lower()) if out is not None else None  # written from the whole solution
     keep = keep or whole is not None
     take = _check_take(solver, positions, missing)

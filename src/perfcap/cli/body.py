@@ -17,7 +17,7 @@ from perfcap.errors import PerfcapError, no_such
 
 TAKE_SUFFIXES = (".c3d", ".trc", ".csv", ".npz")
 BVH_SUFFIXES = (".bvh", ".bvh.gz")
-SOLVED_SUFFIXES = BVH_SUFFIXES + (".glb", ".gltf", ".usd", ".usda", ".usdc")  # = body.solve.OUTPUT_SUFFIXES (no torch for --help)
+SOLVED_SUFFIXES = BVH_SUFFIXES + (".glb", ".gltf", ".usd", ".usda", ".usdc", ".fbx")  # = body.solve.OUTPUT_SUFFIXES (no torch for --help)
 
 
 def _paths(specs: list[str], suffixes: tuple[str, ...], what: str) -> list[str]:
@@ -311,7 +311,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = bs.add_parser("solve", help="solve a marker take (C3D, TRC, CSV, npz) to a BVH")
     p.add_argument("take", help="marker take: .c3d, .trc, .csv or .npz")
-    add_output(p, "the solved take, by suffix: .bvh (.bvh.gz gzipped), glTF (.glb, .gltf), USD (.usda, .usdc, .usd)", required=True)
+    add_output(p, "the solved take, by suffix: .bvh (.bvh.gz gzipped), glTF (.glb, .gltf), USD (.usda, .usdc, .usd), "
+                  ".fbx (through Blender)", required=True)
     p.add_argument("--actor", help="actor profile from 'perfcap body calibrate' (default: calibrate on this take)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="use the layout's mean marker offsets instead of calibrating on the take")
