@@ -110,3 +110,12 @@ def test_cli_and_library_know_the_same_writers():
     from perfcap.cli.body import SOLVED_SUFFIXES
 
     assert set(SOLVED_SUFFIXES) == set(OUTPUT_SUFFIXES)
+
+
+def test_fbx_without_blender_is_one_clear_error_before_solving(solved, capsys, monkeypatch):
+    d, _, _ = solved
+    monkeypatch.setenv("PERFCAP_BLENDER_PYTHON", str(d / "no-blender" / "python"))
+    assert main(["body", "solve", str(d / "take.npz"), "-o", str(d / "nb.fbx")]) == 2
+    err = capsys.readouterr().err
+    assert "FBX is written by Blender" in err and "scripts/setup.sh" in err and "solve:" not in err
+    assert not (d / "nb.fbx").exists()

@@ -113,6 +113,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
     _inputs(args, "take", "actor", "model", "layout", "config")
     check_suffix(args.output, SOLVED_SUFFIXES)
+    if args.output.lower().endswith(".fbx"):
+        from perfcap.anim.fbx import blender_python
+
+        blender_python()  # missing Blender is said before the solve, not after
     if args.preview:
         check_suffix(args.preview, VIDEO)
     if args.report:
