@@ -119,3 +119,37 @@ def test_fbx_without_blender_is_one_clear_error_before_solving(solved, capsys, m
     err = capsys.readouterr().err
     assert "FBX is written by Blender" in err and "scripts/setup.sh" in err and "solve:" not in err
     assert not (d / "nb.fbx").exists()
+
+
+@pytest.fixture(scope="module")
+def animated_head(tmp_path_factory):
+    """A real recorded line (english.wav) animated by the CLI to the ICT head as glTF, and to curves JSON."""
+    d = tmp_path_factory.mktemp("head")
+    wav = shared_path("data", "speech", "english.wav")
+    for out in ("line.glb", "line.gltf"):
+        assert main(["speech", "animate", str(wav), "-o", str(d / out)]) == 0
+    assert main(["speech", "animate", str(wav), "-o", str(d / "line.json"), "--names", "ict"]) == 0
+    return d, json.loads((d / "line.json").read_text())
+
+
+@pytest.mark.parametrize("suffix", ["glb", "gltf"])
+def test_blender_plays_the_speech_curves_on_the_head(animated_head, suffix):
+    d, curves = animated_head
+    n = curves["frames"]
+    frames = [0, n // 2, n - 1]
+    got = blender_read(d / f"line.{suffix}", curves["fps"], frames)
+    assert len(got["shape_key_names"]) == 53  # every ICT-FaceKit expression, animated or not
+    driven = [name for name in curves["names"] if max(curves["curves"][name]) > 0.05]
+    assert "jawOpen" in driven
+    for f in frames:
+        for name in got["shape_key_names"]:
+            want = curves["curves"][name][f] if name in curves["names"] else 0.0
+            assert abs(got["shape_keys"][str(f)][name] - want) <= 1e-3, (f, name)
+
+
+def test_khronos_validator_finds_nothing_in_the_head(animated_head):
+    d, _ = animated_head
+    r = subprocess.run(["node", str(REPO_ROOT / "tools" / "gltf" / "validate.mjs"), str(d / "line.glb")],
+                       capture_output=True, text=True, timeout=120)
+    issues = json.loads(r.stdout)["issues"]
+    assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]

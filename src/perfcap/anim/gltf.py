@@ -90,20 +90,8 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
     times = (np.arange(f) / fps).astype(np.float32)
     verts, tris, vjoint = _bone_mesh(rest_pos, parents, set(moving))
 
-    blobs: list[bytes] = []
-    views, accessors = [], []
-
-    def add(data: np.ndarray, kind: str, comp: int, target: int | None = None, minmax: bool = False) -> int:
-        raw = np.ascontiguousarray(data).tobytes()
-        offset = sum(len(b) for b in blobs)
-        blobs.append(raw + b"\0" * (-len(raw) % 4))
-        views.append(G.BufferView(buffer=0, byteOffset=offset, byteLength=len(raw), target=target))
-        acc = G.Accessor(bufferView=len(views) - 1, componentType=comp, count=len(data), type=kind)
-        if minmax:
-            flat = data.reshape(len(data), -1)
-            acc.min, acc.max = flat.min(0).tolist(), flat.max(0).tolist()
-        accessors.append(acc)
-        return len(accessors) - 1
+    buf = _Buffers()
+    add = buf.add
 
     FLOAT, USHORT, UINT = G.FLOAT, G.UNSIGNED_SHORT, G.UNSIGNED_INT
     a_pos = add(verts, G.VEC3, FLOAT, G.ARRAY_BUFFER, minmax=True)
@@ -139,13 +127,75 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
         nodes=nodes, meshes=[G.Mesh(name="bones", primitives=[prim])],
         skins=[G.Skin(name="skeleton", joints=list(range(j)), skeleton=roots[0], inverseBindMatrices=a_ibm)],
         animations=[G.Animation(name="take", samplers=samplers, channels=channels)],
-        accessors=accessors, bufferViews=views, buffers=[G.Buffer(byteLength=sum(len(b) for b in blobs))],
     )
-    doc.set_binary_blob(b"".join(blobs))
-    with atomic_path(p, inputs) as tmp:
-        if p.suffix.lower() == ".glb":
-            doc.save_binary(str(tmp))
-        else:
-            doc.convert_buffers(G.BufferFormat.DATAURI)
-            doc.save_json(str(tmp))
-    return p
+    return buf.save(doc, p, inputs)
+
+
+class _Buffers:
+    """The one binary buffer of a glTF document, filled accessor by accessor (4-byte aligned)."""
+
+    def __init__(self) -> None:
+        self.blobs: list[bytes] = []
+        self.views: list = []
+        self.accessors: list = []
+
+    def add(self, data: np.ndarray, kind: str, comp: int, target: int | None = None, minmax: bool = False) -> int:
+        import pygltflib as G
+
+        raw = np.ascontiguousarray(data).tobytes()
+        offset = sum(len(b) for b in self.blobs)
+        self.blobs.append(raw + b"\0" * (-len(raw) % 4))
+        self.views.append(G.BufferView(buffer=0, byteOffset=offset, byteLength=len(raw), target=target))
+        acc = G.Accessor(bufferView=len(self.views) - 1, componentType=comp, count=len(data), type=kind)
+        if minmax:
+            flat = data.reshape(len(data), -1)
+            acc.min, acc.max = flat.min(0).tolist(), flat.max(0).tolist()
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def save(self, doc, p: Path, inputs=()) -> Path:
+        """Attach the buffer to ``doc`` and write it to ``p`` atomically: ``.glb`` binary, ``.gltf`` with the
+        buffer as a data URI."""
+        import pygltflib as G
+
+        doc.accessors, doc.bufferViews = self.accessors, self.views
+        doc.buffers = [G.Buffer(byteLength=sum(len(b) for b in self.blobs))]
+        doc.set_binary_blob(b"".join(self.blobs))
+        with atomic_path(p, inputs) as tmp:
+            if p.suffix.lower() == ".glb":
+                doc.save_binary(str(tmp))
+            else:
+                doc.convert_buffers(G.BufferFormat.DATAURI)
+                doc.save_json(str(tmp))
+        return p
+
+
+def write_morph_animation(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray, names: list[str],
+                          deltas: np.ndarray, weights: np.ndarray, fps: float, inputs=()) -> Path:
+    """A mesh with morph targets and their weights animated: ``vertices [V, 3]`` cm, ``triangles [T, 3]``,
+    one target per name with ``deltas [N, V, 3]`` cm, ``weights [F, N]`` at ``fps`` Hz (frame k at k / fps s).
+    The target names are the mesh's ``extras.targetNames`` (Blender names its shape keys so)."""
+    import pygltflib as G
+
+    p = Path(path)
+    if p.suffix.lower() not in SUFFIXES:
+        raise PerfcapError(f"{p}: unknown glTF suffix (use {', '.join(SUFFIXES)})")
+    buf = _Buffers()
+    FLOAT = G.FLOAT
+    a_pos = buf.add((vertices * CM_TO_M).astype(np.float32), G.VEC3, FLOAT, G.ARRAY_BUFFER, minmax=True)
+    a_idx = buf.add(np.asarray(triangles, np.uint32).reshape(-1), G.SCALAR, G.UNSIGNED_INT, G.ELEMENT_ARRAY_BUFFER,
+                    minmax=True)
+    targets = [{"POSITION": buf.add((d * CM_TO_M).astype(np.float32), G.VEC3, FLOAT, G.ARRAY_BUFFER, minmax=True)}
+               for d in deltas]
+    f = len(weights)
+    a_time = buf.add((np.arange(f) / fps).astype(np.float32), G.SCALAR, FLOAT, minmax=True)
+    a_w = buf.add(np.asarray(weights, np.float32).reshape(-1), G.SCALAR, FLOAT)  # F keys x N weights, key-major
+    prim = G.Primitive(attributes=G.Attributes(POSITION=a_pos), indices=a_idx, targets=targets)
+    mesh = G.Mesh(name="head", primitives=[prim], weights=[0.0] * len(names), extras={"targetNames": list(names)})
+    doc = G.GLTF2(
+        asset=G.Asset(version="2.0", generator="perfcap"), scene=0, scenes=[G.Scene(name="take", nodes=[0])],
+        nodes=[G.Node(name="head", mesh=0)], meshes=[mesh],
+        animations=[G.Animation(name="take", samplers=[G.AnimationSampler(input=a_time, output=a_w, interpolation="LINEAR")],
+                                channels=[G.AnimationChannel(sampler=0, target=G.AnimationChannelTarget(node=0, path="weights"))])],
+    )
+    return buf.save(doc, p, inputs)

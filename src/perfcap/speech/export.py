@@ -10,6 +10,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 from perfcap.anim import curves as curves_io
 from perfcap.anim.curves import Curves
 from perfcap.anim.io import write_text_atomic
@@ -43,7 +45,23 @@ def named(curves: Curves, names: str = "arkit") -> Curves:
     return Curves(n, v, curves.fps, dict(curves.metadata))
 
 
-SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv"}
+SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv", ".glb": "gltf", ".gltf": "gltf"}
+FORMATS = FORMATS + ("gltf",)
+
+
+def write_head(curves: Curves, out: str | os.PathLike, inputs=()) -> Path:
+    """The ICT-FaceKit head (:mod:`perfcap.face.ict`) with its 53 expressions as glTF morph targets and
+    ``curves`` (ICT names) as their animated weights, one key per frame; expressions the curves lack stay 0."""
+    from perfcap.anim import gltf
+    from perfcap.face.ict import FaceModel
+
+    fm = FaceModel()
+    verts, tris, deltas = fm.compact()
+    w = np.zeros((len(curves.values), len(fm.names)), np.float32)
+    for i, n in enumerate(fm.names):
+        if n in curves.names:
+            w[:, i] = curves[n]
+    return gltf.write_morph_animation(out, verts, tris, fm.names, deltas, w, curves.fps, inputs)
 
 
 def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names: str = "arkit",
@@ -51,7 +69,7 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
     """Write ``curves`` (ICT names, :data:`perfcap.speech.controls.CONTROLS` order) in ``fmt``.
 
     ``fmt``: ``json`` (curves + mouth cues), ``csv``/``tsv`` (curve table), ``rhubarb-json`` /
-    ``rhubarb-tsv`` (cues only). Default from the suffix (:data:`SUFFIX_FORMATS`); any other suffix needs
+    ``rhubarb-tsv`` (cues only), ``gltf`` (``.glb``/``.gltf``: the ICT head, :func:`write_head`). Default from the suffix (:data:`SUFFIX_FORMATS`); any other suffix needs
     ``fmt``, so a typo never silently writes one format under another's name.
     """
     out = Path(out)
@@ -66,6 +84,8 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
         return write_text_atomic(out, rhubarb_json(cues, curves.duration, sound_file), inputs)
     if fmt == "rhubarb-tsv":
         return write_text_atomic(out, rhubarb_tsv(cues, curves.duration), inputs)
+    if fmt == "gltf":
+        return write_head(curves, out, inputs)
     c = named(curves, names)
     if fmt == "json":
         c.metadata = {**c.metadata, "soundFile": sound_file, "names": names, "mouthCues": cues}

@@ -17,39 +17,12 @@ import numpy as np
 
 from perfcap.anim.curves import Curves
 from perfcap.anim.io import atomic_path
-from perfcap.config import shared_path
+from perfcap.face.ict import FaceModel
 from perfcap.errors import PerfcapError
 from perfcap.speech.features import SR
 from perfcap.speech.rules import mouth_shapes
 
-RANGES = {"face": (0, 9409), "mouth_socket": (11248, 13294), "gums": (14062, 17039), "teeth": (17039, 21451)}
-COLORS = {"face": (150, 175, 215), "mouth_socket": (40, 30, 60), "gums": (90, 90, 170), "teeth": (225, 230, 230)}
 PLOT = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthSmile_L", "mouthPress_L", "mouthRollLower"]
-
-
-class FaceModel:
-    """ICT-FaceKit neutral + expression deltas, restricted to the rendered parts."""
-
-    def __init__(self) -> None:
-        z = np.load(shared_path("data", "face", "ict-facekit", "ict_facekit.npz"))
-        self.neutral = z["neutral"].astype(np.float32)
-        self.names = [str(n) for n in z["expression_names"]]
-        self.deltas = z["expression_deltas"].astype(np.float32)
-        tri = z["triangles"]
-        keep, color = [], []
-        for part, (a, b) in RANGES.items():
-            m = (tri >= a).all(1) & (tri < b).all(1)
-            keep.append(tri[m])
-            color += [COLORS[part]] * int(m.sum())
-        self.tri = np.concatenate(keep)
-        self.color = np.array(color, np.float32)
-
-    def vertices(self, weights: dict[str, float]) -> np.ndarray:
-        v = self.neutral.copy()
-        for n, w in weights.items():
-            if n in self.names and w != 0:
-                v += w * self.deltas[self.names.index(n)]
-        return v
 
 
 def render_face(fm: FaceModel, v: np.ndarray, size: int, view: tuple[float, float, float, float]) -> np.ndarray:
