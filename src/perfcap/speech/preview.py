@@ -17,7 +17,7 @@ import numpy as np
 
 from perfcap.anim.curves import Curves
 from perfcap.anim.io import atomic_path
-from perfcap.face.ict import FaceModel
+from perfcap.face.ict import RANGES, FaceModel
 from perfcap.errors import PerfcapError
 from perfcap.speech.features import SR
 from perfcap.speech.rules import mouth_shapes
