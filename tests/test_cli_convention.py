@@ -139,7 +139,7 @@ def inputs(tmp_path):
 def test_unknown_output_suffix_lists_the_known_ones(tmp_path, inputs, capsys):
     t = inputs
     for argv, known in (
-        (["body", "solve", t["take.c3d"], "-o", tmp_path / "x.txt"], "(known: .bvh, .bvh.gz)"),
+        (["body", "solve", t["take.c3d"], "-o", tmp_path / "x.txt"], "(known: .bvh, .bvh.gz, .glb, .gltf, .usd, .usda, .usdc, .fbx)"),
         (["body", "solve", t["take.c3d"], "-o", tmp_path / "x.bvh", "--preview", tmp_path / "p.avi"],
          "(known: .mp4, .gif)"),
         (["body", "preview", t["take.bvh"], "-o", tmp_path / "x.webm"], "(known: .mp4, .gif)"),
