@@ -16,7 +16,7 @@ import sys
 from perfcap.cli.common import Parser
 from perfcap.errors import PerfcapError, no_such
 
-STAGES = ("body", "face", "speech")
+STAGES = ("body", "face", "speech", "view")
 
 
 def version() -> str:

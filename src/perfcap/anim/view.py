@@ -1,0 +1,87 @@
+"""``perfcap view RESULT -o view.html``: one self-contained page that plays a result in any browser.
+
+RESULT is a glTF perfcap wrote (a solved take, ``-o take.glb``; the talking head, ``speech animate -o
+line.glb``) or a BVH (turned into the same glTF). The page holds the glTF (base64) and the viewer script:
+three.js and its glTF loader, bundled by esbuild when perfcap is set up (``tools/viewer``,
+``scripts/setup.d/viewer.sh``), so it opens offline. It shows the animation with a timeline, play/pause,
+frame step and speed; frame k is at k / rate s (glTF time 0 is frame 0).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from perfcap.anim.io import write_text_atomic
+from perfcap.config import REPO_ROOT
+from perfcap.errors import PerfcapError, require_file
+
+BUNDLE = REPO_ROOT / "tools" / "viewer" / "dist" / "viewer.js"
+INPUTS = (".glb", ".gltf", ".bvh", ".bvh.gz")
+
+PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"><title>{title}</title>
+<style>
+ html, body {{ margin: 0; height: 100%; background: #202428; color: #ddd; font: 13px sans-serif; }}
+ #view {{ position: absolute; inset: 0 0 44px 0; }}
+ #bar {{ position: absolute; left: 0; right: 0; bottom: 0; height: 44px; display: flex; gap: 8px;
+        align-items: center; padding: 0 10px; background: #15181b; }}
+ #frame {{ flex: 1; }}
+</style></head>
+<body><div id="view"></div>
+<div id="bar"><button id="play">play</button><button id="prev">&lt;</button><button id="next">&gt;</button>
+<input id="frame" type="range" min="0" max="0" step="1" value="0"><span id="label"></span>
+<select id="speed"><option>0.25</option><option>0.5</option><option selected>1</option><option>2</option></select>
+<span>{title}</span></div>
+<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
+<script>{bundle}</script>
+</body></html>
+"""
+
+
+def _glb_bytes(path: Path) -> bytes:
+    import pygltflib
+
+    if path.suffix.lower() == ".glb":
+        return path.read_bytes()
+    if path.suffix.lower() == ".gltf":
+        return b"".join(pygltflib.GLTF2.load(str(path)).save_to_bytes())
+    from perfcap.anim import gltf
+    from perfcap.anim.bvh import read_bvh
+
+    bvh = read_bvh(path)
+    rot, pos = bvh.local_pose()
+    with tempfile.TemporaryDirectory() as d:
+        return gltf.write_skeleton(Path(d) / "take.glb", bvh.skeleton, rot, pos, bvh.fps).read_bytes()
+
+
+def _timing(glb: bytes) -> tuple[int, float]:
+    """Frames and rate (Hz) of the first animation: its keys are one per frame from time 0."""
+    import pygltflib
+
+    g = pygltflib.GLTF2.load_from_bytes(glb)
+    if not g.animations:
+        return 1, 30.0
+    acc = g.accessors[g.animations[0].samplers[0].input]
+    n, end = int(acc.count), float(acc.max[0]) if acc.max else 0.0
+    return n, (n - 1) / end if n > 1 and end > 0 else 30.0
+
+
+def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None) -> Path:
+    """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically."""
+    p = require_file(result)
+    if not p.name.lower().endswith(INPUTS):
+        raise PerfcapError(f"{p}: perfcap view plays {', '.join(INPUTS)} files")
+    if not BUNDLE.exists():
+        raise PerfcapError(f"{BUNDLE} is missing: run scripts/setup.sh (it builds the viewer with npm)")
+    glb = _glb_bytes(p)
+    frames, fps = _timing(glb)
+    title = title or p.name
+    meta = {"frames": frames, "fps": fps, "title": title}
+    page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)),
+                       data=base64.b64encode(glb).decode("ascii"), bundle=BUNDLE.read_text().replace("</script", "<\\/script"))
+    return write_text_atomic(out, page, inputs=[p])

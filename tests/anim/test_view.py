@@ -1,0 +1,84 @@
+"""`perfcap view`: the page opens in headless Chromium (Debian's, driven by Playwright) with no console
+error, draws something, and shows the joints and the face where perfcap put them at a given frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from perfcap.anim.bvh import read_bvh
+from perfcap.anim.skeleton import fk
+from perfcap.cli.main import main
+from perfcap.config import REPO_ROOT, shared_path
+
+DEMO_BVH = REPO_ROOT / "src" / "perfcap" / "data" / "demo" / "demo_take.bvh"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:  # its own browser download needs the network: Debian's chromium instead
+        b = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                               args=["--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"])
+        yield b
+        b.close()
+
+
+def open_page(browser, path):
+    page = browser.new_page(viewport={"width": 640, "height": 480})
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(path.as_uri())
+    try:
+        page.wait_for_function("window.perfcap && window.perfcap.ready", timeout=60000)
+    except Exception:  # noqa: BLE001 - say what the page said
+        pytest.fail(f"the page never became ready; its errors: {errors}")
+    return page, errors
+
+
+def test_a_solved_take_plays_where_the_bvh_puts_it(browser, tmp_path):
+    assert main(["view", str(DEMO_BVH), "-o", str(tmp_path / "take.html")]) == 0
+    bvh = read_bvh(DEMO_BVH)
+    world = fk(*bvh.local_pose(), bvh.skeleton.parents)[1] * 0.01  # m, Y up: the page's (glTF's) frame
+    page, errors = open_page(browser, tmp_path / "take.html")
+    assert page.evaluate("[perfcap.frames, Math.round(perfcap.fps)]") == [len(world), round(bvh.fps)]
+    for k in (0, len(world) // 2, len(world) - 1):
+        page.evaluate(f"perfcap.setFrame({k})")
+        for j in (0, 5, len(bvh.skeleton.names) - 1):
+            got = page.evaluate(f"perfcap.jointPosition({json.dumps(bvh.skeleton.names[j])})")
+            assert np.abs(np.array(got) - world[k, j]).max() < 1e-3, (k, bvh.skeleton.names[j])  # 1 mm
+    shot = np.frombuffer(page.screenshot(type="png"), np.uint8)
+    import cv2
+
+    img = cv2.imdecode(shot, cv2.IMREAD_COLOR)[:-44]  # the 3D view, not the control bar
+    background = np.array([0x28, 0x24, 0x20])  # BGR of the page's background
+    assert (np.abs(img.astype(int) - background).sum(-1) > 60).mean() > 0.01  # the figure covers > 1 %
+    assert errors == []
+
+
+def test_the_talking_head_plays_the_curves(browser, tmp_path):
+    wav = shared_path("data", "speech", "english.wav")
+    assert main(["speech", "animate", str(wav), "-o", str(tmp_path / "line.glb")]) == 0
+    assert main(["speech", "animate", str(wav), "-o", str(tmp_path / "line.json"), "--names", "ict"]) == 0
+    assert main(["view", str(tmp_path / "line.glb"), "-o", str(tmp_path / "line.html")]) == 0
+    curves = json.loads((tmp_path / "line.json").read_text())
+    page, errors = open_page(browser, tmp_path / "line.html")
+    k = int(np.argmax(curves["curves"]["jawOpen"]))
+    page.evaluate(f"perfcap.setFrame({k})")
+    for name in ("jawOpen", "mouthPucker", "mouthClose"):
+        assert abs(page.evaluate(f"perfcap.morphWeight('{name}')") - curves["curves"][name][k]) < 1e-3
+    assert errors == []
+
+
+def test_bad_inputs_are_one_clear_error(tmp_path, capsys):
+    (tmp_path / "x.txt").write_text("not a result")
+    assert main(["view", str(tmp_path / "x.txt"), "-o", str(tmp_path / "v.html")]) == 2
+    assert main(["view", str(DEMO_BVH), "-o", str(tmp_path / "v.htm")]) == 2
+    assert main(["view", str(tmp_path / "none.glb"), "-o", str(tmp_path / "v.html")]) == 2
+    err = capsys.readouterr().err
+    assert "plays .glb" in err and "unknown output suffix" in err and "no such file" in err
+    assert not (tmp_path / "v.html").exists()

@@ -1,0 +1,107 @@
+// The page `perfcap view` writes: plays the glTF embedded in it (a solved take, or the talking head) with
+// a timeline, play/pause, frame step and speed. Bundled with three.js by esbuild into dist/viewer.js, so the
+// page needs no network. window.perfcap is what the tests drive: ready, frames, fps, setFrame(k),
+// jointPosition(name) -> [x, y, z] in metres (glTF world, Y up), morphWeight(name).
+import * as THREE from "three";
+import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
+import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+
+const data = document.getElementById("perfcap-data");
+const meta = JSON.parse(data.dataset.meta);
+const bytes = Uint8Array.from(atob(data.textContent.trim()), (c) => c.charCodeAt(0));
+
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(1);
+const view = document.getElementById("view");
+renderer.setSize(view.clientWidth, view.clientHeight);
+view.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x202428);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 2.5));
+const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+sun.position.set(2, 4, 3);
+scene.add(sun);
+scene.add(new THREE.GridHelper(10, 20, 0x555555, 0x333333));
+const camera = new THREE.PerspectiveCamera(40, view.clientWidth / view.clientHeight, 0.01, 100);
+const controls = new OrbitControls(camera, renderer.domElement);
+
+const ui = {
+  slider: document.getElementById("frame"), label: document.getElementById("label"),
+  play: document.getElementById("play"), speed: document.getElementById("speed"),
+};
+const state = { frame: 0, playing: false, mixer: null, action: null, root: null, last: 0, follow: null, at: null };
+
+function frameCount() { return meta.frames; }
+
+function show(k) {
+  state.frame = Math.max(0, Math.min(frameCount() - 1, k));
+  if (state.mixer) {
+    state.action.time = state.frame / meta.fps;  // frame k at k / fps s: glTF time 0 is frame 0
+    state.mixer.update(0);
+  }
+  state.root.updateMatrixWorld(true);
+  if (state.follow && state.at) {  // the camera keeps its offset from the moving root: a walking take stays in view
+    const p = state.follow.getWorldPosition(new THREE.Vector3());
+    const d = p.clone().sub(state.at);
+    camera.position.add(d);
+    controls.target.add(d);
+    state.at = p;
+  }
+  ui.slider.value = String(Math.round(state.frame));
+  ui.label.textContent = `frame ${Math.round(state.frame)} / ${frameCount() - 1} (${(state.frame / meta.fps).toFixed(2)} s)`;
+  renderer.render(scene, camera);
+}
+
+function tick(now) {
+  if (state.playing) {
+    const dt = (now - state.last) / 1000;
+    let k = state.frame + dt * meta.fps * parseFloat(ui.speed.value);
+    if (k > frameCount() - 1) k = 0;
+    show(k);
+  }
+  state.last = now;
+  controls.update();
+  renderer.render(scene, camera);
+  requestAnimationFrame(tick);
+}
+
+new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
+  state.root = gltf.scene;
+  scene.add(gltf.scene);
+  if (gltf.animations.length) {
+    state.mixer = new THREE.AnimationMixer(gltf.scene);
+    state.action = state.mixer.clipAction(gltf.animations[0]);
+    state.action.play();
+    state.action.paused = true;  // the page sets the time; the mixer only evaluates it
+    const moving = gltf.animations[0].tracks.find((t) => t.name.endsWith(".position"));
+    if (moving) state.follow = gltf.scene.getObjectByName(moving.name.slice(0, -".position".length));
+  }
+  show(0);
+  const box = new THREE.Box3().setFromObject(gltf.scene);
+  const c = box.getCenter(new THREE.Vector3());
+  const size = box.getSize(new THREE.Vector3()).length() || 1;
+  camera.position.set(c.x, c.y + size * 0.2, c.z + size * 1.6);
+  controls.target.copy(c);
+  if (state.follow) state.at = state.follow.getWorldPosition(new THREE.Vector3());
+  ui.slider.max = String(frameCount() - 1);
+  ui.slider.oninput = () => { state.playing = false; ui.play.textContent = "play"; show(parseFloat(ui.slider.value)); };
+  ui.play.onclick = () => { state.playing = !state.playing; ui.play.textContent = state.playing ? "pause" : "play"; };
+  document.getElementById("prev").onclick = () => show(Math.round(state.frame) - 1);
+  document.getElementById("next").onclick = () => show(Math.round(state.frame) + 1);
+  window.perfcap = {
+    ready: true, frames: frameCount(), fps: meta.fps, title: meta.title,
+    setFrame: (k) => show(k),
+    jointPosition: (name) => {
+      const o = state.root.getObjectByName(name);
+      return o ? o.getWorldPosition(new THREE.Vector3()).toArray() : null;
+    },
+    morphWeight: (name) => {
+      let w = null;
+      state.root.traverse((o) => {
+        if (o.morphTargetDictionary && name in o.morphTargetDictionary) w = o.morphTargetInfluences[o.morphTargetDictionary[name]];
+      });
+      return w;
+    },
+  };
+  requestAnimationFrame(tick);
+}, (err) => { console.error("perfcap view: cannot read the glTF:", err); });
