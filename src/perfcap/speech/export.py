@@ -19,7 +19,7 @@ from perfcap.errors import PerfcapError, unknown_suffix
 from perfcap.speech.controls import to_arkit
 from perfcap.speech.rules import mouth_cues
 
-FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv")
+FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf")
 
 
 def rhubarb_json(cues: list[dict], duration: float, sound_file: str = "") -> str:
@@ -46,7 +46,6 @@ def named(curves: Curves, names: str = "arkit") -> Curves:
 
 
 SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv", ".glb": "gltf", ".gltf": "gltf"}
-FORMATS = FORMATS + ("gltf",)
 
 
 def write_head(curves: Curves, out: str | os.PathLike, inputs=()) -> Path:
