@@ -126,13 +126,13 @@ def animated_head(tmp_path_factory):
     """A real recorded line (english.wav) animated by the CLI to the ICT head as glTF, and to curves JSON."""
     d = tmp_path_factory.mktemp("head")
     wav = shared_path("data", "speech", "english.wav")
-    for out in ("line.glb", "line.gltf"):
+    for out in ("line.glb", "line.gltf", "line.usda", "line.usdc"):
         assert main(["speech", "animate", str(wav), "-o", str(d / out)]) == 0
     assert main(["speech", "animate", str(wav), "-o", str(d / "line.json"), "--names", "ict"]) == 0
     return d, json.loads((d / "line.json").read_text())
 
 
-@pytest.mark.parametrize("suffix", ["glb", "gltf"])
+@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc"])
 def test_blender_plays_the_speech_curves_on_the_head(animated_head, suffix):
     d, curves = animated_head
     n = curves["frames"]
@@ -153,3 +153,13 @@ def test_khronos_validator_finds_nothing_in_the_head(animated_head):
                        capture_output=True, text=True, timeout=120)
     issues = json.loads(r.stdout)["issues"]
     assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]
+
+
+def test_usd_head_passes_the_validators(animated_head):
+    from pxr import Usd, UsdValidation
+
+    d, curves = animated_head
+    stage = Usd.Stage.Open(str(d / "line.usda"))
+    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+    assert [e.GetMessage() for e in errors] == []
+    assert stage.GetEndTimeCode() == curves["frames"] - 1 and stage.GetTimeCodesPerSecond() == curves["fps"]

@@ -31,9 +31,7 @@ SUFFIXES = (".usd", ".usda", ".usdc")
 
 def joint_paths(skeleton: Skeleton) -> list[str]:
     """UsdSkel joint paths: each joint's name after its ancestors', ``/``-separated, made valid identifiers."""
-    from pxr import Tf
-
-    names = [Tf.MakeValidIdentifier(n) for n in skeleton.names]
+    names = [_identifier(n) for n in skeleton.names]
     paths: list[str] = []
     for j, p in enumerate(skeleton.parents):
         paths.append(names[j] if p < 0 else f"{paths[p]}/{names[j]}")
@@ -44,7 +42,7 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
                    fps: float, inputs=()) -> Path:
     """Write an animated skeleton: ``local_rot [F, J, 3, 3]`` and ``local_pos [F, J, 3]`` cm at ``fps`` Hz,
     to ``.usd``/``.usda``/``.usdc`` by suffix."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
 
     p = Path(path)
     if p.suffix.lower() not in SUFFIXES:
@@ -61,12 +59,7 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
         fmt = "usdc" if p.suffix.lower() == ".usdc" else "usda" if p.suffix.lower() == ".usda" else None
         layer = Sdf.Layer.CreateNew(str(tmp), {"format": fmt} if fmt else {})
         stage = Usd.Stage.Open(layer)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 0.01)
-        stage.SetTimeCodesPerSecond(fps)
-        stage.SetFramesPerSecond(fps)
-        stage.SetStartTimeCode(0)
-        stage.SetEndTimeCode(f - 1)
+        _stage_metadata(stage, fps, f)
         root = UsdSkel.Root.Define(stage, "/take")
         stage.SetDefaultPrim(root.GetPrim())
         skel = UsdSkel.Skeleton.Define(stage, "/take/skeleton")
@@ -85,3 +78,66 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
         UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
         layer.Save()
     return p
+
+
+def write_blend_shapes(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray, names: list[str],
+                       deltas: np.ndarray, weights: np.ndarray, fps: float, inputs=()) -> Path:
+    """A mesh with blend shapes and their weights animated, as UsdSkel has them: ``/head`` a ``SkelRoot``
+    holding the ``Mesh`` ``/head/mesh`` (``vertices [V, 3]`` cm, ``triangles [T, 3]``) with one ``BlendShape``
+    child per name (``deltas [N, V, 3]`` cm as offsets), bound to ``/head/skeleton`` (no joints), whose
+    ``SkelAnimation`` holds ``weights [F, N]`` per time code (time code k = frame k at ``fps``)."""
+    from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+    p = Path(path)
+    if p.suffix.lower() not in SUFFIXES:
+        raise PerfcapError(f"{p}: unknown USD suffix (use {', '.join(SUFFIXES)})")
+    f = len(weights)
+    with atomic_path(p, inputs) as tmp:
+        fmt = "usdc" if p.suffix.lower() == ".usdc" else "usda" if p.suffix.lower() == ".usda" else None
+        layer = Sdf.Layer.CreateNew(str(tmp), {"format": fmt} if fmt else {})
+        stage = Usd.Stage.Open(layer)
+        _stage_metadata(stage, fps, f)
+        root = UsdSkel.Root.Define(stage, "/head")
+        stage.SetDefaultPrim(root.GetPrim())
+        mesh = UsdGeom.Mesh.Define(stage, "/head/mesh")
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, np.float32)))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(triangles)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(np.asarray(triangles, np.int32).reshape(-1).tolist()))
+        tokens = [_identifier(n) for n in names]
+        targets = []
+        for n, d in zip(tokens, deltas):
+            shape = UsdSkel.BlendShape.Define(stage, f"/head/mesh/{n}")
+            shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(d, np.float32)))
+            targets.append(shape.GetPath())
+        skel = UsdSkel.Skeleton.Define(stage, "/head/skeleton")
+        skel.CreateJointsAttr([])
+        anim = UsdSkel.Animation.Define(stage, "/head/skeleton/take")
+        anim.CreateBlendShapesAttr(tokens)
+        w_attr = anim.CreateBlendShapeWeightsAttr()
+        for k in range(f):
+            w_attr.Set(Vt.FloatArray.FromNumpy(np.asarray(weights[k], np.float32)), k)
+        UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+        binding.CreateBlendShapesAttr(tokens)
+        binding.CreateBlendShapeTargetsRel().SetTargets(targets)
+        layer.Save()
+    return p
+
+
+def _identifier(name: str) -> str:
+    from pxr import Tf
+
+    return Tf.MakeValidIdentifier(name)
+
+
+def _stage_metadata(stage, fps: float, frames: int) -> None:
+    """Centimetres, Y up, the take's rate, time codes 0 .. frames - 1."""
+    from pxr import UsdGeom
+
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    stage.SetTimeCodesPerSecond(fps)
+    stage.SetFramesPerSecond(fps)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(frames - 1)

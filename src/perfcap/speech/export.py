@@ -19,7 +19,7 @@ from perfcap.errors import PerfcapError, unknown_suffix
 from perfcap.speech.controls import to_arkit
 from perfcap.speech.rules import mouth_cues
 
-FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf")
+FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf", "usd")
 
 
 def rhubarb_json(cues: list[dict], duration: float, sound_file: str = "") -> str:
@@ -45,13 +45,15 @@ def named(curves: Curves, names: str = "arkit") -> Curves:
     return Curves(n, v, curves.fps, dict(curves.metadata))
 
 
-SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv", ".glb": "gltf", ".gltf": "gltf"}
+SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv", ".glb": "gltf", ".gltf": "gltf", ".usda": "usd",
+                  ".usdc": "usd", ".usd": "usd"}
 
 
-def write_head(curves: Curves, out: str | os.PathLike, inputs=()) -> Path:
-    """The ICT-FaceKit head (:mod:`perfcap.face.ict`) with its 53 expressions as glTF morph targets and
-    ``curves`` (ICT names) as their animated weights, one key per frame; expressions the curves lack stay 0."""
-    from perfcap.anim import gltf
+def write_head(curves: Curves, out: str | os.PathLike, fmt: str = "gltf", inputs=()) -> Path:
+    """The ICT-FaceKit head (:mod:`perfcap.face.ict`) with its 53 expressions as glTF morph targets or USD
+    blend shapes (``fmt``) and ``curves`` (ICT names) as their animated weights, one key per frame;
+    expressions the curves lack stay 0."""
+    from perfcap.anim import gltf, usd
     from perfcap.face.ict import FaceModel
 
     fm = FaceModel()
@@ -60,7 +62,8 @@ def write_head(curves: Curves, out: str | os.PathLike, inputs=()) -> Path:
     for i, n in enumerate(fm.names):
         if n in curves.names:
             w[:, i] = curves[n]
-    return gltf.write_morph_animation(out, verts, tris, fm.names, deltas, w, curves.fps, inputs)
+    write = gltf.write_morph_animation if fmt == "gltf" else usd.write_blend_shapes
+    return write(out, verts, tris, fm.names, deltas, w, curves.fps, inputs)
 
 
 def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names: str = "arkit",
@@ -83,8 +86,8 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
         return write_text_atomic(out, rhubarb_json(cues, curves.duration, sound_file), inputs)
     if fmt == "rhubarb-tsv":
         return write_text_atomic(out, rhubarb_tsv(cues, curves.duration), inputs)
-    if fmt == "gltf":
-        return write_head(curves, out, inputs)
+    if fmt in ("gltf", "usd"):
+        return write_head(curves, out, fmt, inputs)
     c = named(curves, names)
     if fmt == "json":
         c.metadata = {**c.metadata, "soundFile": sound_file, "names": names, "mouthCues": cues}
