@@ -126,13 +126,13 @@ def animated_head(tmp_path_factory):
     """A real recorded line (english.wav) animated by the CLI to the ICT head as glTF, and to curves JSON."""
     d = tmp_path_factory.mktemp("head")
     wav = shared_path("data", "speech", "english.wav")
-    for out in ("line.glb", "line.gltf", "line.usda", "line.usdc"):
+    for out in ("line.glb", "line.gltf", "line.usda", "line.usdc", "line.fbx"):
         assert main(["speech", "animate", str(wav), "-o", str(d / out)]) == 0
     assert main(["speech", "animate", str(wav), "-o", str(d / "line.json"), "--names", "ict"]) == 0
     return d, json.loads((d / "line.json").read_text())
 
 
-@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc"])
+@pytest.mark.parametrize("suffix", ["glb", "gltf", "usda", "usdc", "fbx"])
 def test_blender_plays_the_speech_curves_on_the_head(animated_head, suffix):
     d, curves = animated_head
     n = curves["frames"]

@@ -35,17 +35,29 @@ def blender_python() -> Path:
     return p
 
 
-def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.ndarray, local_pos: np.ndarray,
-                   fps: float, inputs=()) -> Path:
-    """:func:`perfcap.anim.gltf.write_skeleton`'s take as ``.fbx``, exported by Blender (module docstring)."""
-    p = Path(path)
+def _through_blender(p: Path, write_gltf, frames: int, fps: float, inputs=()) -> Path:
+    """``write_gltf(path)`` writes a glTF; Blender turns it into ``p`` (``.fbx``), atomically."""
     if p.suffix.lower() not in SUFFIXES:
         raise PerfcapError(f"{p}: unknown FBX suffix (use .fbx)")
     py = blender_python()
     with tempfile.TemporaryDirectory() as d, atomic_path(p, inputs) as tmp:
-        src = gltf.write_skeleton(Path(d) / "take.glb", skeleton, local_rot, local_pos, fps)
+        src = write_gltf(Path(d) / "take.glb")
         r = subprocess.run([str(py), str(Path(__file__).with_name("blender_fbx.py")), str(src), str(tmp), str(fps),
-                            str(len(local_rot))], capture_output=True, text=True)
+                            str(frames)], capture_output=True, text=True)
         if r.returncode != 0 or not tmp.stat().st_size:
             raise PerfcapError(f"Blender could not write {p}: {(r.stderr or r.stdout).strip()[-500:]}")
     return p
+
+
+def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.ndarray, local_pos: np.ndarray,
+                   fps: float, inputs=()) -> Path:
+    """:func:`perfcap.anim.gltf.write_skeleton`'s take as ``.fbx``, exported by Blender (module docstring)."""
+    return _through_blender(Path(path), lambda g: gltf.write_skeleton(g, skeleton, local_rot, local_pos, fps),
+                            len(local_rot), fps, inputs)
+
+
+def write_morph_animation(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray, names: list[str],
+                          deltas: np.ndarray, weights: np.ndarray, fps: float, inputs=()) -> Path:
+    """:func:`perfcap.anim.gltf.write_morph_animation`'s mesh as ``.fbx`` (shape keys, their weights baked)."""
+    return _through_blender(Path(path), lambda g: gltf.write_morph_animation(g, vertices, triangles, names, deltas,
+                                                                            weights, fps), len(weights), fps, inputs)

@@ -196,7 +196,7 @@ def cmd_finetune(a) -> int:
     return 0
 
 
-FORMATS = ["json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf", "usd"]  # = speech.export.FORMATS (no import: --help stays light)
+FORMATS = ["json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf", "usd", "fbx"]  # = speech.export.FORMATS (no import: --help stays light)
 MODEL_HELP = "speech model (default: the shipped models/speech/speech_unet.pt)"
 
 
@@ -276,7 +276,7 @@ def register(subparsers) -> None:
 
     p = sub.add_parser("animate", help="audio -> curves (JSON/CSV) and mouth cues")
     _source_args(p)
-    add_output(p, "curves: .json, .csv or .tsv, or the ICT head animated: .glb, .gltf, .usda, .usdc (or any name with --format)",
+    add_output(p, "curves: .json, .csv or .tsv, or the ICT head animated: .glb, .gltf, .usda, .usdc, .fbx (or any name with --format)",
                required=True)
     _format_args(p)
     p.add_argument("--cues", default=None, help="also write Rhubarb mouth cues here (.json, or .tsv/.txt)")
@@ -284,7 +284,7 @@ def register(subparsers) -> None:
 
     p = sub.add_parser("say", help="text -> TTS audio + rule curves from exact phoneme timings")
     p.add_argument("text", help="text or a .txt file")
-    add_output(p, "curves: .json, .csv or .tsv, or the ICT head animated: .glb, .gltf, .usda, .usdc (or any name with --format)",
+    add_output(p, "curves: .json, .csv or .tsv, or the ICT head animated: .glb, .gltf, .usda, .usdc, .fbx (or any name with --format)",
                required=True)
     p.add_argument("--wav", default=None, help="also write the synthesized audio here (.wav)")
     p.add_argument("--engine", default="espeak", choices=["espeak", "mbrola", "flite", "festival"],

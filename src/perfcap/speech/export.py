@@ -19,7 +19,7 @@ from perfcap.errors import PerfcapError, unknown_suffix
 from perfcap.speech.controls import to_arkit
 from perfcap.speech.rules import mouth_cues
 
-FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf", "usd")
+FORMATS = ("json", "csv", "tsv", "rhubarb-json", "rhubarb-tsv", "gltf", "usd", "fbx")
 
 
 def rhubarb_json(cues: list[dict], duration: float, sound_file: str = "") -> str:
@@ -46,14 +46,14 @@ def named(curves: Curves, names: str = "arkit") -> Curves:
 
 
 SUFFIX_FORMATS = {".json": "json", ".csv": "csv", ".tsv": "tsv", ".glb": "gltf", ".gltf": "gltf", ".usda": "usd",
-                  ".usdc": "usd", ".usd": "usd"}
+                  ".usdc": "usd", ".usd": "usd", ".fbx": "fbx"}
 
 
 def write_head(curves: Curves, out: str | os.PathLike, fmt: str = "gltf", inputs=()) -> Path:
-    """The ICT-FaceKit head (:mod:`perfcap.face.ict`) with its 53 expressions as glTF morph targets or USD
-    blend shapes (``fmt``) and ``curves`` (ICT names) as their animated weights, one key per frame;
+    """The ICT-FaceKit head (:mod:`perfcap.face.ict`) with its 53 expressions as glTF morph targets, USD blend
+    shapes or FBX shape keys (``fmt``) and ``curves`` (ICT names) as their animated weights, one key per frame;
     expressions the curves lack stay 0."""
-    from perfcap.anim import gltf, usd
+    from perfcap.anim import fbx, gltf, usd
     from perfcap.face.ict import FaceModel
 
     fm = FaceModel()
@@ -62,7 +62,7 @@ def write_head(curves: Curves, out: str | os.PathLike, fmt: str = "gltf", inputs
     for i, n in enumerate(fm.names):
         if n in curves.names:
             w[:, i] = curves[n]
-    write = gltf.write_morph_animation if fmt == "gltf" else usd.write_blend_shapes
+    write = {"gltf": gltf.write_morph_animation, "usd": usd.write_blend_shapes, "fbx": fbx.write_morph_animation}[fmt]
     return write(out, verts, tris, fm.names, deltas, w, curves.fps, inputs)
 
 
@@ -71,7 +71,7 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
     """Write ``curves`` (ICT names, :data:`perfcap.speech.controls.CONTROLS` order) in ``fmt``.
 
     ``fmt``: ``json`` (curves + mouth cues), ``csv``/``tsv`` (curve table), ``rhubarb-json`` /
-    ``rhubarb-tsv`` (cues only), ``gltf`` (``.glb``/``.gltf``: the ICT head, :func:`write_head`). Default from the suffix (:data:`SUFFIX_FORMATS`); any other suffix needs
+    ``rhubarb-tsv`` (cues only), ``gltf``, ``usd``, ``fbx`` (the ICT head animated, :func:`write_head`). Default from the suffix (:data:`SUFFIX_FORMATS`); any other suffix needs
     ``fmt``, so a typo never silently writes one format under another's name.
     """
     out = Path(out)
@@ -86,7 +86,7 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
         return write_text_atomic(out, rhubarb_json(cues, curves.duration, sound_file), inputs)
     if fmt == "rhubarb-tsv":
         return write_text_atomic(out, rhubarb_tsv(cues, curves.duration), inputs)
-    if fmt in ("gltf", "usd"):
+    if fmt in ("gltf", "usd", "fbx"):
         return write_head(curves, out, fmt, inputs)
     c = named(curves, names)
     if fmt == "json":
