@@ -16,6 +16,7 @@ frame k**, from ``startTimeCode`` 0 to ``endTimeCode`` F - 1.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -42,11 +43,8 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
                    fps: float, inputs=()) -> Path:
     """Write an animated skeleton: ``local_rot [F, J, 3, 3]`` and ``local_pos [F, J, 3]`` cm at ``fps`` Hz,
     to ``.usd``/``.usda``/``.usdc`` by suffix."""
-    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
+    from pxr import Gf, UsdSkel, Vt
 
-    p = Path(path)
-    if p.suffix.lower() not in SUFFIXES:
-        raise PerfcapError(f"{p}: unknown USD suffix (use {', '.join(SUFFIXES)})")
     f, j = local_rot.shape[:2]
     parents = np.asarray(skeleton.parents)
     rest_world = fk(np.broadcast_to(np.eye(3), (1, j, 3, 3)), skeleton.offsets[None], parents)[1][0]
@@ -55,13 +53,7 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
         return [Gf.Matrix4d(1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, *map(float, x), 1) for x in t]
 
     quat = R.quat_normalize(R.mat_to_quat(local_rot)).astype(np.float32)  # [F, J, 4] w x y z
-    with atomic_path(p, inputs) as tmp:
-        fmt = "usdc" if p.suffix.lower() == ".usdc" else "usda" if p.suffix.lower() == ".usda" else None
-        layer = Sdf.Layer.CreateNew(str(tmp), {"format": fmt} if fmt else {})
-        stage = Usd.Stage.Open(layer)
-        _stage_metadata(stage, fps, f)
-        root = UsdSkel.Root.Define(stage, "/take")
-        stage.SetDefaultPrim(root.GetPrim())
+    with _stage(path, fps, f, "/take", inputs) as stage:
         skel = UsdSkel.Skeleton.Define(stage, "/take/skeleton")
         paths = joint_paths(skeleton)
         skel.CreateJointsAttr(paths)
@@ -76,8 +68,7 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
             tr.Set(Vt.Vec3fArray.FromNumpy(local_pos[k].astype(np.float32)), k)
             rot.Set(Vt.QuatfArray([Gf.Quatf(float(q[0]), float(q[1]), float(q[2]), float(q[3])) for q in quat[k]]), k)
         UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
-        layer.Save()
-    return p
+    return Path(path)
 
 
 def write_blend_shapes(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray, names: list[str],
@@ -86,19 +77,10 @@ def write_blend_shapes(path: str | os.PathLike, vertices: np.ndarray, triangles:
     holding the ``Mesh`` ``/head/mesh`` (``vertices [V, 3]`` cm, ``triangles [T, 3]``) with one ``BlendShape``
     child per name (``deltas [N, V, 3]`` cm as offsets), bound to ``/head/skeleton`` (no joints), whose
     ``SkelAnimation`` holds ``weights [F, N]`` per time code (time code k = frame k at ``fps``)."""
-    from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
+    from pxr import UsdGeom, UsdSkel, Vt
 
-    p = Path(path)
-    if p.suffix.lower() not in SUFFIXES:
-        raise PerfcapError(f"{p}: unknown USD suffix (use {', '.join(SUFFIXES)})")
     f = len(weights)
-    with atomic_path(p, inputs) as tmp:
-        fmt = "usdc" if p.suffix.lower() == ".usdc" else "usda" if p.suffix.lower() == ".usda" else None
-        layer = Sdf.Layer.CreateNew(str(tmp), {"format": fmt} if fmt else {})
-        stage = Usd.Stage.Open(layer)
-        _stage_metadata(stage, fps, f)
-        root = UsdSkel.Root.Define(stage, "/head")
-        stage.SetDefaultPrim(root.GetPrim())
+    with _stage(path, fps, f, "/head", inputs) as stage:
         mesh = UsdGeom.Mesh.Define(stage, "/head/mesh")
         mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, np.float32)))
         mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(triangles)))
@@ -121,8 +103,7 @@ def write_blend_shapes(path: str | os.PathLike, vertices: np.ndarray, triangles:
         binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
         binding.CreateBlendShapesAttr(tokens)
         binding.CreateBlendShapeTargetsRel().SetTargets(targets)
-        layer.Save()
-    return p
+    return Path(path)
 
 
 def _identifier(name: str) -> str:
@@ -131,13 +112,26 @@ def _identifier(name: str) -> str:
     return Tf.MakeValidIdentifier(name)
 
 
-def _stage_metadata(stage, fps: float, frames: int) -> None:
-    """Centimetres, Y up, the take's rate, time codes 0 .. frames - 1."""
-    from pxr import UsdGeom
+@contextlib.contextmanager
+def _stage(path: str | os.PathLike, fps: float, frames: int, root: str, inputs=()):
+    """A new stage written atomically to ``path`` (``.usdc`` crate, ``.usda`` text, ``.usd`` crate):
+    centimetres, Y up, the take's rate, time codes 0 .. frames - 1, a ``SkelRoot`` at ``root`` as its default
+    prim. Saved when the block ends."""
+    from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
-    stage.SetTimeCodesPerSecond(fps)
-    stage.SetFramesPerSecond(fps)
-    stage.SetStartTimeCode(0)
-    stage.SetEndTimeCode(frames - 1)
+    p = Path(path)
+    if p.suffix.lower() not in SUFFIXES:
+        raise PerfcapError(f"{p}: unknown USD suffix (use {', '.join(SUFFIXES)})")
+    with atomic_path(p, inputs) as tmp:
+        fmt = {".usdc": "usdc", ".usda": "usda"}.get(p.suffix.lower())
+        layer = Sdf.Layer.CreateNew(str(tmp), {"format": fmt} if fmt else {})
+        stage = Usd.Stage.Open(layer)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        stage.SetStartTimeCode(0)
+        stage.SetEndTimeCode(frames - 1)
+        stage.SetDefaultPrim(UsdSkel.Root.Define(stage, root).GetPrim())
+        yield stage
+        layer.Save()
