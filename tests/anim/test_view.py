@@ -64,13 +64,15 @@ def test_the_talking_head_plays_the_curves(browser, tmp_path):
     wav = shared_path("data", "speech", "english.wav")
     assert main(["speech", "animate", str(wav), "-o", str(tmp_path / "line.glb")]) == 0
     assert main(["speech", "animate", str(wav), "-o", str(tmp_path / "line.json"), "--names", "ict"]) == 0
-    assert main(["view", str(tmp_path / "line.glb"), "-o", str(tmp_path / "line.html")]) == 0
+    assert main(["view", str(tmp_path / "line.glb"), "-o", str(tmp_path / "line.html"), "--audio", str(wav)]) == 0
     curves = json.loads((tmp_path / "line.json").read_text())
     page, errors = open_page(browser, tmp_path / "line.html")
     k = int(np.argmax(curves["curves"]["jawOpen"]))
     page.evaluate(f"perfcap.setFrame({k})")
     for name in ("jawOpen", "mouthPucker", "mouthClose"):
         assert abs(page.evaluate(f"perfcap.morphWeight('{name}')") - curves["curves"][name][k]) < 1e-3
+    page.wait_for_function("isFinite(perfcap.audioSeconds())", timeout=30000)  # the line's sound is in the page
+    assert abs(page.evaluate("perfcap.audioSeconds()") - curves["frames"] / curves["fps"]) < 0.1
     assert errors == []
 
 

@@ -4,7 +4,8 @@ RESULT is a glTF perfcap wrote (a solved take, ``-o take.glb``; the talking head
 line.glb``) or a BVH (turned into the same glTF). The page holds the glTF (base64) and the viewer script:
 three.js and its glTF loader, bundled by esbuild when perfcap is set up (``tools/viewer``,
 ``scripts/setup.d/viewer.sh``), so it opens offline. It shows the animation with a timeline, play/pause,
-frame step and speed; frame k is at k / rate s (glTF time 0 is frame 0).
+frame step and speed; frame k is at k / rate s (glTF time 0 is frame 0). With a sound file (``--audio``)
+the sound plays with the animation and is its clock.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from perfcap.errors import PerfcapError, require_file
 
 BUNDLE = REPO_ROOT / "tools" / "viewer" / "dist" / "viewer.js"
 INPUTS = (".glb", ".gltf", ".bvh", ".bvh.gz")
+AUDIO = {".wav": "audio/wav", ".ogg": "audio/ogg", ".flac": "audio/flac", ".mp3": "audio/mpeg"}
 
 PAGE = """<!doctype html>
 <html><head><meta charset="utf-8"><title>{title}</title>
@@ -37,7 +39,7 @@ PAGE = """<!doctype html>
 <input id="frame" type="range" min="0" max="0" step="1" value="0"><span id="label"></span>
 <select id="speed"><option>0.25</option><option>0.5</option><option selected>1</option><option>2</option></select>
 <span>{title}</span></div>
-<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
+{audio}<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
 <script>{bundle}</script>
 </body></html>
 """
@@ -71,8 +73,10 @@ def _timing(glb: bytes) -> tuple[int, float]:
     return n, (n - 1) / end if n > 1 and end > 0 else 30.0
 
 
-def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None) -> Path:
-    """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically."""
+def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None,
+               audio: str | os.PathLike | None = None) -> Path:
+    """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically. ``audio``: a
+    sound file played with it (a talking head's line: WAV, Ogg, FLAC or MP3, embedded as it is)."""
     p = require_file(result)
     if not p.name.lower().endswith(INPUTS):
         raise PerfcapError(f"{p}: perfcap view plays {', '.join(INPUTS)} files")
@@ -82,6 +86,13 @@ def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | N
     frames, fps = _timing(glb)
     title = title or p.name
     meta = {"frames": frames, "fps": fps, "title": title}
-    page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)),
+    sound = ""
+    if audio is not None:  # the file as it is: browsers play these four themselves
+        a = require_file(audio)
+        mime = AUDIO.get(a.suffix.lower())
+        if mime is None:
+            raise PerfcapError(f"{a}: the page plays {', '.join(AUDIO)} sound files")
+        sound = f'<audio id="audio" preload="auto" src="data:{mime};base64,{base64.b64encode(a.read_bytes()).decode()}"></audio>\n'
+    page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)), audio=sound,
                        data=base64.b64encode(glb).decode("ascii"), bundle=BUNDLE.read_text().replace("</script", "<\\/script"))
-    return write_text_atomic(out, page, inputs=[p])
+    return write_text_atomic(out, page, inputs=[p] + ([audio] if audio else []))

@@ -9,7 +9,7 @@ def cmd_view(a) -> int:
     from perfcap.anim.view import write_view
 
     check_suffix(a.output, (".html",))
-    write_view(a.result, a.output, a.title)
+    write_view(a.result, a.output, a.title, a.audio)
     print(f"wrote {a.output}")
     return 0
 
@@ -19,4 +19,5 @@ def register(subparsers) -> None:
     p.add_argument("result", help="a solved take or talking head as .glb/.gltf, or a .bvh")
     add_output(p, "the page (.html)", required=True)
     p.add_argument("--title", default=None, help="the page's title (default: the result's file name)")
+    p.add_argument("--audio", default=None, help="a sound file to play with it (a talking head's line)")
     p.set_defaults(func=cmd_view)

@@ -29,6 +29,7 @@ const ui = {
   slider: document.getElementById("frame"), label: document.getElementById("label"),
   play: document.getElementById("play"), speed: document.getElementById("speed"),
 };
+const audio = document.getElementById("audio");  // the line's sound, when the page has it
 const state = { frame: 0, playing: false, mixer: null, action: null, root: null, last: 0, follow: null, at: null };
 
 function frameCount() { return meta.frames; }
@@ -54,8 +55,12 @@ function show(k) {
 
 function tick(now) {
   if (state.playing) {
-    const dt = (now - state.last) / 1000;
-    let k = state.frame + dt * meta.fps * parseFloat(ui.speed.value);
+    let k;
+    if (audio && !audio.paused) {
+      k = audio.currentTime * meta.fps;  // the sound is the clock: the face stays on its syllables
+    } else {
+      k = state.frame + ((now - state.last) / 1000) * meta.fps * parseFloat(ui.speed.value);
+    }
     if (k > frameCount() - 1) k = 0;
     show(k);
   }
@@ -85,11 +90,22 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   if (state.follow) state.at = state.follow.getWorldPosition(new THREE.Vector3());
   ui.slider.max = String(frameCount() - 1);
   ui.slider.oninput = () => { state.playing = false; ui.play.textContent = "play"; show(parseFloat(ui.slider.value)); };
-  ui.play.onclick = () => { state.playing = !state.playing; ui.play.textContent = state.playing ? "pause" : "play"; };
+  ui.play.onclick = () => {
+    state.playing = !state.playing;
+    ui.play.textContent = state.playing ? "pause" : "play";
+    if (audio) {
+      if (state.playing) {
+        audio.currentTime = state.frame / meta.fps;
+        audio.playbackRate = parseFloat(ui.speed.value);
+        audio.play().catch(() => {});  // a browser may refuse sound without a click; the face plays on
+      } else audio.pause();
+    }
+  };
   document.getElementById("prev").onclick = () => show(Math.round(state.frame) - 1);
   document.getElementById("next").onclick = () => show(Math.round(state.frame) + 1);
   window.perfcap = {
     ready: true, frames: frameCount(), fps: meta.fps, title: meta.title,
+    audioSeconds: () => (audio ? audio.duration : null),
     setFrame: (k) => show(k),
     jointPosition: (name) => {
       const o = state.root.getObjectByName(name);
