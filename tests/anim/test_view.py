@@ -84,3 +84,28 @@ def test_bad_inputs_are_one_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "plays .glb" in err and "unknown output suffix" in err and "no such file" in err
     assert not (tmp_path / "v.html").exists()
+
+
+def test_a_solve_is_shown_over_its_observed_markers(browser, tmp_path):
+    from perfcap.body.c3d import MarkerTake, read_markers, write_markers
+
+    t = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
+    take = MarkerTake(t.names, t.positions[:120], t.missing[:120], t.rate_hz)
+    write_markers(tmp_path / "take.npz", take)
+    assert main(["body", "solve", str(tmp_path / "take.npz"), "-o", str(tmp_path / "take.glb")]) == 0
+    assert main(["view", str(tmp_path / "take.glb"), "--markers", str(tmp_path / "take.npz"),
+                 "-o", str(tmp_path / "take.html")]) == 0
+    page, errors = open_page(browser, tmp_path / "take.html")
+    k = 60
+    page.evaluate(f"perfcap.setFrame({k})")
+    for i in range(len(take.names)):
+        got = page.evaluate(f"perfcap.markerPosition({i})")
+        if take.missing[k, i]:
+            assert got is None
+        else:
+            assert np.abs(np.array(got) - take.positions[k, i] * 0.01).max() < 1e-5  # m, as the skeleton's
+    assert errors == []
+    short = MarkerTake(t.names, t.positions[:50], t.missing[:50], t.rate_hz)
+    write_markers(tmp_path / "short.npz", short)
+    assert main(["view", str(tmp_path / "take.glb"), "--markers", str(tmp_path / "short.npz"),
+                 "-o", str(tmp_path / "bad.html")]) == 2  # another take's markers: refused

@@ -17,6 +17,8 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from perfcap.anim.io import write_text_atomic
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, require_file
@@ -39,7 +41,7 @@ PAGE = """<!doctype html>
 <input id="frame" type="range" min="0" max="0" step="1" value="0"><span id="label"></span>
 <select id="speed"><option>0.25</option><option>0.5</option><option selected>1</option><option>2</option></select>
 <span>{title}</span></div>
-{audio}<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
+{audio}{markers}<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
 <script>{bundle}</script>
 </body></html>
 """
@@ -74,9 +76,11 @@ def _timing(glb: bytes) -> tuple[int, float]:
 
 
 def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None,
-               audio: str | os.PathLike | None = None) -> Path:
+               audio: str | os.PathLike | None = None, markers: tuple[list[str], np.ndarray] | None = None) -> Path:
     """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically. ``audio``: a
-    sound file played with it (a talking head's line: WAV, Ogg, FLAC or MP3, embedded as it is)."""
+    sound file played with it (a talking head's line: WAV, Ogg, FLAC or MP3, embedded as it is).
+    ``markers``: the observed markers drawn with a solved take, ``(names, [F, M, 3] cm, Y up, NaN where
+    missing)``, one row per frame of the result."""
     p = require_file(result)
     if not p.name.lower().endswith(INPUTS):
         raise PerfcapError(f"{p}: perfcap view plays {', '.join(INPUTS)} files")
@@ -93,6 +97,15 @@ def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | N
         if mime is None:
             raise PerfcapError(f"{a}: the page plays {', '.join(AUDIO)} sound files")
         sound = f'<audio id="audio" preload="auto" src="data:{mime};base64,{base64.b64encode(a.read_bytes()).decode()}"></audio>\n'
-    page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)), audio=sound,
+    points = ""
+    if markers is not None:
+        names, xyz = markers
+        if len(xyz) != frames:
+            raise PerfcapError(f"the markers have {len(xyz)} frames, {p} has {frames}: give the take it was solved from")
+        data = (np.asarray(xyz, np.float32) * 0.01).tobytes()  # cm -> the page's metres
+        info = html.escape(json.dumps({"markers": len(names), "names": list(names)}))
+        points = (f'<script type="application/octet-stream" id="perfcap-markers" data-meta="{info}">'
+                  f'{base64.b64encode(data).decode("ascii")}</script>\n')
+    page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)), audio=sound, markers=points,
                        data=base64.b64encode(glb).decode("ascii"), bundle=BUNDLE.read_text().replace("</script", "<\\/script"))
     return write_text_atomic(out, page, inputs=[p] + ([audio] if audio else []))

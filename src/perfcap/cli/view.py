@@ -9,7 +9,15 @@ def cmd_view(a) -> int:
     from perfcap.anim.view import write_view
 
     check_suffix(a.output, (".html",))
-    write_view(a.result, a.output, a.title, a.audio)
+    markers = None
+    if a.markers:
+        import numpy as np
+
+        from perfcap.body.c3d import read_markers
+
+        take = read_markers(a.markers)
+        markers = take.names, np.where(take.missing[..., None], np.nan, take.positions)
+    write_view(a.result, a.output, a.title, a.audio, markers)
     print(f"wrote {a.output}")
     return 0
 
@@ -20,4 +28,6 @@ def register(subparsers) -> None:
     add_output(p, "the page (.html)", required=True)
     p.add_argument("--title", default=None, help="the page's title (default: the result's file name)")
     p.add_argument("--audio", default=None, help="a sound file to play with it (a talking head's line)")
+    p.add_argument("--markers", default=None,
+                   help="the marker take a solved take came from (.c3d, .trc, .csv, .npz): its markers drawn with it")
     p.set_defaults(func=cmd_view)

@@ -30,6 +30,14 @@ const ui = {
   play: document.getElementById("play"), speed: document.getElementById("speed"),
 };
 const audio = document.getElementById("audio");  // the line's sound, when the page has it
+
+// The observed markers, when the page has them: [frames, markers, 3] float32 metres, NaN where missing.
+const markerData = document.getElementById("perfcap-markers");
+const markers = markerData ? (() => {
+  const raw = Uint8Array.from(atob(markerData.textContent.trim()), (c) => c.charCodeAt(0));
+  const m = JSON.parse(markerData.dataset.meta);
+  return { xyz: new Float32Array(raw.buffer), count: m.markers, names: m.names };
+})() : null;
 const state = { frame: 0, playing: false, mixer: null, action: null, root: null, last: 0, follow: null, at: null };
 
 function frameCount() { return meta.frames; }
@@ -41,6 +49,16 @@ function show(k) {
     state.mixer.update(0);
   }
   state.root.updateMatrixWorld(true);
+  if (markers) {  // the frame's observed markers; a missing one is parked out of sight
+    const f = Math.round(state.frame), pos = state.markerPoints.geometry.attributes.position;
+    for (let i = 0; i < markers.count; i++) {
+      const o = (f * markers.count + i) * 3;
+      const x = markers.xyz[o];
+      if (Number.isNaN(x)) pos.setXYZ(i, 0, -1000, 0);
+      else pos.setXYZ(i, x, markers.xyz[o + 1], markers.xyz[o + 2]);
+    }
+    pos.needsUpdate = true;
+  }
   if (state.follow && state.at) {  // the camera keeps its offset from the moving root: a walking take stays in view
     const p = state.follow.getWorldPosition(new THREE.Vector3());
     const d = p.clone().sub(state.at);
@@ -73,6 +91,13 @@ function tick(now) {
 new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   state.root = gltf.scene;
   scene.add(gltf.scene);
+  if (markers) {
+    const g = new THREE.BufferGeometry();
+    g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(markers.count * 3), 3));
+    state.markerPoints = new THREE.Points(g, new THREE.PointsMaterial({ color: 0xff9933, size: 0.03 }));
+    state.markerPoints.frustumCulled = false;
+    scene.add(state.markerPoints);
+  }
   if (gltf.animations.length) {
     state.mixer = new THREE.AnimationMixer(gltf.scene);
     state.action = state.mixer.clipAction(gltf.animations[0]);
@@ -106,6 +131,11 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   window.perfcap = {
     ready: true, frames: frameCount(), fps: meta.fps, title: meta.title,
     audioSeconds: () => (audio ? audio.duration : null),
+    markerPosition: (i) => {  // the i-th observed marker as drawn now, null where missing
+      if (!markers) return null;
+      const p = state.markerPoints.geometry.attributes.position;
+      return p.getY(i) === -1000 ? null : [p.getX(i), p.getY(i), p.getZ(i)];
+    },
     setFrame: (k) => show(k),
     jointPosition: (name) => {
       const o = state.root.getObjectByName(name);
