@@ -110,6 +110,10 @@ def test_cli_and_library_know_the_same_writers():
     from perfcap.cli.body import SOLVED_SUFFIXES
 
     assert set(SOLVED_SUFFIXES) == set(OUTPUT_SUFFIXES)
+    from perfcap.cli.speech import FORMATS as CLI_FORMATS
+    from perfcap.speech.export import FORMATS
+
+    assert set(CLI_FORMATS) == set(FORMATS)
 
 
 def test_fbx_without_blender_is_one_clear_error_before_solving(solved, capsys, monkeypatch):
