@@ -20,3 +20,28 @@ def test_train_checkpoint_resume_export(tmp_path, labels, franck):
     m, pkg = load_model(out)
     assert pkg["step"] == 5 and m.cfg.widths == (8, 16, 16, 16)
     assert np.isfinite(m(__import__("torch").zeros(1, 1, 96, 96))[0].detach().numpy()).all()
+
+
+class _Payload:
+    """An object whose unpickling would run code: it would create the file named by ``path``."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_crafted_face_model_is_refused_without_running_code(tmp_path):
+    import pytest
+    import torch
+
+    from perfcap.errors import PerfcapError
+    from perfcap.face.train import load_model
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "model.pt"
+    torch.save({"format": "perfcap-face-model", "model": {}, "meta": _Payload(marker)}, bad)
+    with pytest.raises(PerfcapError, match="refused"):
+        load_model(bad)
+    assert not marker.exists()
