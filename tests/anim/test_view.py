@@ -109,3 +109,23 @@ def test_a_solve_is_shown_over_its_observed_markers(browser, tmp_path):
     write_markers(tmp_path / "short.npz", short)
     assert main(["view", str(tmp_path / "take.glb"), "--markers", str(tmp_path / "short.npz"),
                  "-o", str(tmp_path / "bad.html")]) == 2  # another take's markers: refused
+
+
+def test_a_second_solve_is_drawn_beside_on_the_same_clock(browser, tmp_path):
+    from perfcap.body.c3d import MarkerTake, read_markers, write_markers
+
+    t = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
+    write_markers(tmp_path / "take.npz", MarkerTake(t.names, t.positions[:120], t.missing[:120], t.rate_hz))
+    assert main(["body", "solve", str(tmp_path / "take.npz"), "-o", str(tmp_path / "take.glb")]) == 0
+    assert main(["body", "solve", str(tmp_path / "take.npz"), "-o", str(tmp_path / "raw.bvh"), "--no-refine"]) == 0
+    assert main(["view", str(tmp_path / "take.glb"), "--beside", str(tmp_path / "raw.bvh"),
+                 "-o", str(tmp_path / "two.html")]) == 0
+    raw = read_bvh(tmp_path / "raw.bvh")
+    world = fk(*raw.local_pose(), raw.skeleton.parents)[1] * 0.01
+    page, errors = open_page(browser, tmp_path / "two.html")
+    page.wait_for_function("window.perfcap.besideReady === true", timeout=30000)
+    for k in (0, 90):
+        page.evaluate(f"perfcap.setFrame({k})")
+        got = page.evaluate("perfcap.besideJointPosition('Hand_L')")
+        assert np.abs(np.array(got) - world[k, raw.skeleton.names.index("Hand_L")]).max() < 1e-3
+    assert errors == []

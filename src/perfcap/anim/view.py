@@ -41,7 +41,7 @@ PAGE = """<!doctype html>
 <input id="frame" type="range" min="0" max="0" step="1" value="0"><span id="label"></span>
 <select id="speed"><option>0.25</option><option>0.5</option><option selected>1</option><option>2</option></select>
 <span>{title}</span></div>
-{audio}{markers}<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
+{audio}{markers}{beside}<script type="application/octet-stream" id="perfcap-data" data-meta="{meta}">{data}</script>
 <script>{bundle}</script>
 </body></html>
 """
@@ -76,11 +76,13 @@ def _timing(glb: bytes) -> tuple[int, float]:
 
 
 def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None,
-               audio: str | os.PathLike | None = None, markers: tuple[list[str], np.ndarray] | None = None) -> Path:
+               audio: str | os.PathLike | None = None, markers: tuple[list[str], np.ndarray] | None = None,
+               beside: str | os.PathLike | None = None) -> Path:
     """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically. ``audio``: a
     sound file played with it (a talking head's line: WAV, Ogg, FLAC or MP3, embedded as it is).
     ``markers``: the observed markers drawn with a solved take, ``(names, [F, M, 3] cm, Y up, NaN where
-    missing)``, one row per frame of the result."""
+    missing)``, one row per frame of the result. ``beside``: a second result of the same take (a baseline's
+    solve), drawn 1 m to the side in another colour, on the same timeline."""
     p = require_file(result)
     if not p.name.lower().endswith(INPUTS):
         raise PerfcapError(f"{p}: perfcap view plays {', '.join(INPUTS)} files")
@@ -106,6 +108,17 @@ def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | N
         info = html.escape(json.dumps({"markers": len(names), "names": list(names)}))
         points = (f'<script type="application/octet-stream" id="perfcap-markers" data-meta="{info}">'
                   f'{base64.b64encode(data).decode("ascii")}</script>\n')
+    second = ""
+    if beside is not None:
+        b = require_file(beside)
+        if not b.name.lower().endswith(INPUTS):
+            raise PerfcapError(f"{b}: perfcap view plays {', '.join(INPUTS)} files")
+        glb2 = _glb_bytes(b)
+        if _timing(glb2)[0] != frames:
+            raise PerfcapError(f"{b} has {_timing(glb2)[0]} frames, {p} has {frames}: give two results of one take")
+        second = (f'<script type="application/octet-stream" id="perfcap-beside" data-offset="1.0">'
+                  f'{base64.b64encode(glb2).decode("ascii")}</script>\n')
     page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)), audio=sound, markers=points,
+                       beside=second,
                        data=base64.b64encode(glb).decode("ascii"), bundle=BUNDLE.read_text().replace("</script", "<\\/script"))
-    return write_text_atomic(out, page, inputs=[p] + ([audio] if audio else []))
+    return write_text_atomic(out, page, inputs=[p] + [q for q in (audio, beside) if q])

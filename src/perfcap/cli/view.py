@@ -17,7 +17,7 @@ def cmd_view(a) -> int:
 
         take = read_markers(a.markers)
         markers = take.names, np.where(take.missing[..., None], np.nan, take.positions)
-    write_view(a.result, a.output, a.title, a.audio, markers)
+    write_view(a.result, a.output, a.title, a.audio, markers, a.beside)
     print(f"wrote {a.output}")
     return 0
 
@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     add_output(p, "the page (.html)", required=True)
     p.add_argument("--title", default=None, help="the page's title (default: the result's file name)")
     p.add_argument("--audio", default=None, help="a sound file to play with it (a talking head's line)")
+    p.add_argument("--beside", default=None,
+                   help="a second result of the same take (e.g. a baseline's solve), drawn beside it in blue")
     p.add_argument("--markers", default=None,
                    help="the marker take a solved take came from (.c3d, .trc, .csv, .npz): its markers drawn with it")
     p.set_defaults(func=cmd_view)

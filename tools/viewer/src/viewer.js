@@ -38,16 +38,23 @@ const markers = markerData ? (() => {
   const m = JSON.parse(markerData.dataset.meta);
   return { xyz: new Float32Array(raw.buffer), count: m.markers, names: m.names };
 })() : null;
+// A second result drawn beside the first (a baseline's solve of the same take), tinted, on the same clock.
+const besideData = document.getElementById("perfcap-beside");
+const beside = { mixer: null, action: null, root: null };
+
 const state = { frame: 0, playing: false, mixer: null, action: null, root: null, last: 0, follow: null, at: null };
 
 function frameCount() { return meta.frames; }
 
 function show(k) {
   state.frame = Math.max(0, Math.min(frameCount() - 1, k));
-  if (state.mixer) {
-    state.action.time = state.frame / meta.fps;  // frame k at k / fps s: glTF time 0 is frame 0
-    state.mixer.update(0);
+  for (const m of [state, beside]) {
+    if (m.mixer) {
+      m.action.time = state.frame / meta.fps;  // frame k at k / fps s: glTF time 0 is frame 0
+      m.mixer.update(0);
+    }
   }
+  if (beside.root) beside.root.updateMatrixWorld(true);
   state.root.updateMatrixWorld(true);
   if (markers) {  // the frame's observed markers; a missing one is parked out of sight
     const f = Math.round(state.frame), pos = state.markerPoints.geometry.attributes.position;
@@ -131,6 +138,12 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   window.perfcap = {
     ready: true, frames: frameCount(), fps: meta.fps, title: meta.title,
     audioSeconds: () => (audio ? audio.duration : null),
+    besideJointPosition: (name) => {  // in the baseline's own frame (before the page's offset)
+      const o = beside.root && beside.root.getObjectByName(name);
+      if (!o) return null;
+      const p = o.getWorldPosition(new THREE.Vector3());
+      return [p.x - beside.root.position.x, p.y - beside.root.position.y, p.z - beside.root.position.z];
+    },
     markerPosition: (i) => {  // the i-th observed marker as drawn now, null where missing
       if (!markers) return null;
       const p = state.markerPoints.geometry.attributes.position;
@@ -149,5 +162,22 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
       return w;
     },
   };
+  if (besideData) {
+    const b = Uint8Array.from(atob(besideData.textContent.trim()), (c) => c.charCodeAt(0));
+    new GLTFLoader().parse(b.buffer, "", (g) => {
+      beside.root = g.scene;
+      g.scene.position.x = parseFloat(besideData.dataset.offset);  // metres to the side, so both are seen
+      g.scene.traverse((o) => { if (o.isMesh) o.material = new THREE.MeshStandardMaterial({ color: 0x66aaff }); });
+      scene.add(g.scene);
+      if (g.animations.length) {
+        beside.mixer = new THREE.AnimationMixer(g.scene);
+        beside.action = beside.mixer.clipAction(g.animations[0]);
+        beside.action.play();
+        beside.action.paused = true;
+      }
+      show(state.frame);
+      window.perfcap.besideReady = true;
+    }, (err) => { console.error("perfcap view: cannot read the second glTF:", err); });
+  }
   requestAnimationFrame(tick);
 }, (err) => { console.error("perfcap view: cannot read the glTF:", err); });
