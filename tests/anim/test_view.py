@@ -129,3 +129,18 @@ def test_a_second_solve_is_drawn_beside_on_the_same_clock(browser, tmp_path):
         got = page.evaluate("perfcap.besideJointPosition('Hand_L')")
         assert np.abs(np.array(got) - world[k, raw.skeleton.names.index("Hand_L")]).max() < 1e-3
     assert errors == []
+
+
+def test_joints_are_coloured_by_the_reports_errors(browser, tmp_path):
+    report = REPO_ROOT / "reports" / "body" / "test_found.json"  # the shipped model's test-split evaluation
+    assert main(["view", str(DEMO_BVH), "--report", str(report), "-o", str(tmp_path / "err.html")]) == 0
+    per_joint = json.loads(report.read_text())["per_joint"]
+    page, errors = open_page(browser, tmp_path / "err.html")
+    colours = {j: page.evaluate(f"perfcap.jointColor({json.dumps(j)})") for j in per_joint}
+    worst = max(per_joint, key=lambda j: per_joint[j]["position_mm"]["mean"])
+    best = min(per_joint, key=lambda j: per_joint[j]["position_mm"]["mean"])
+    assert all(c is not None for c in colours.values())
+    assert colours[worst][0] > colours[best][0] and colours[worst][1] <= colours[best][1]  # redder, no greener
+    assert errors == []
+    (tmp_path / "bad.json").write_text('{"per_joint": 3}')
+    assert main(["view", str(DEMO_BVH), "--report", str(tmp_path / "bad.json"), "-o", str(tmp_path / "b.html")]) == 2

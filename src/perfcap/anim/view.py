@@ -77,12 +77,14 @@ def _timing(glb: bytes) -> tuple[int, float]:
 
 def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | None = None,
                audio: str | os.PathLike | None = None, markers: tuple[list[str], np.ndarray] | None = None,
-               beside: str | os.PathLike | None = None) -> Path:
+               beside: str | os.PathLike | None = None, report: str | os.PathLike | None = None) -> Path:
     """Write the page for ``result`` (module docstring) to ``out`` (``.html``), atomically. ``audio``: a
     sound file played with it (a talking head's line: WAV, Ogg, FLAC or MP3, embedded as it is).
     ``markers``: the observed markers drawn with a solved take, ``(names, [F, M, 3] cm, Y up, NaN where
     missing)``, one row per frame of the result. ``beside``: a second result of the same take (a baseline's
-    solve), drawn 1 m to the side in another colour, on the same timeline."""
+    solve), drawn 1 m to the side in another colour, on the same timeline. ``report``: a ``perfcap body
+    evaluate --report`` JSON; each joint of its ``per_joint`` gets a sphere coloured by its mean position
+    error (green 10 mm or less, red 50 mm or more)."""
     p = require_file(result)
     if not p.name.lower().endswith(INPUTS):
         raise PerfcapError(f"{p}: perfcap view plays {', '.join(INPUTS)} files")
@@ -92,6 +94,15 @@ def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | N
     frames, fps = _timing(glb)
     title = title or p.name
     meta = {"frames": frames, "fps": fps, "title": title}
+    if report is not None:
+        from perfcap.anim.io import read_document
+
+        per_joint = read_document(report, "a perfcap body evaluate report", "json").get("per_joint")
+        try:
+            meta["joint_error_mm"] = {str(j): float(v["position_mm"]["mean"]) for j, v in per_joint.items()}
+        except (AttributeError, KeyError, TypeError, ValueError):
+            raise PerfcapError(f"{report}: no per-joint position errors (a 'perfcap body evaluate --report' file "
+                               "has them)") from None
     sound = ""
     if audio is not None:  # the file as it is: browsers play these four themselves
         a = require_file(audio)
@@ -121,4 +132,4 @@ def write_view(result: str | os.PathLike, out: str | os.PathLike, title: str | N
     page = PAGE.format(title=html.escape(title), meta=html.escape(json.dumps(meta)), audio=sound, markers=points,
                        beside=second,
                        data=base64.b64encode(glb).decode("ascii"), bundle=BUNDLE.read_text().replace("</script", "<\\/script"))
-    return write_text_atomic(out, page, inputs=[p] + [q for q in (audio, beside) if q])
+    return write_text_atomic(out, page, inputs=[p] + [q for q in (audio, beside, report) if q])

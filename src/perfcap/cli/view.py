@@ -17,7 +17,7 @@ def cmd_view(a) -> int:
 
         take = read_markers(a.markers)
         markers = take.names, np.where(take.missing[..., None], np.nan, take.positions)
-    write_view(a.result, a.output, a.title, a.audio, markers, a.beside)
+    write_view(a.result, a.output, a.title, a.audio, markers, a.beside, a.report)
     print(f"wrote {a.output}")
     return 0
 
@@ -30,6 +30,8 @@ def register(subparsers) -> None:
     p.add_argument("--audio", default=None, help="a sound file to play with it (a talking head's line)")
     p.add_argument("--beside", default=None,
                    help="a second result of the same take (e.g. a baseline's solve), drawn beside it in blue")
+    p.add_argument("--report", default=None,
+                   help="a 'perfcap body evaluate --report' JSON: each joint coloured by its mean position error")
     p.add_argument("--markers", default=None,
                    help="the marker take a solved take came from (.c3d, .trc, .csv, .npz): its markers drawn with it")
     p.set_defaults(func=cmd_view)

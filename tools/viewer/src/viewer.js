@@ -95,9 +95,24 @@ function tick(now) {
   requestAnimationFrame(tick);
 }
 
+// Error colours: a sphere on each joint of the report, green at <= 10 mm mean error, red at >= 50 mm.
+function errorColor(mm) {
+  const t = Math.max(0, Math.min(1, (mm - 10) / 40));
+  return new THREE.Color().setHSL((1 - t) / 3, 0.9, 0.5);
+}
+
 new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   state.root = gltf.scene;
   scene.add(gltf.scene);
+  state.jointColors = {};
+  for (const [name, mm] of Object.entries(meta.joint_error_mm || {})) {
+    const joint = gltf.scene.getObjectByName(name);
+    if (!joint) continue;
+    const c = errorColor(mm);
+    const ball = new THREE.Mesh(new THREE.SphereGeometry(0.025, 12, 8), new THREE.MeshBasicMaterial({ color: c }));
+    joint.add(ball);  // rides with its joint
+    state.jointColors[name] = [c.r, c.g, c.b];
+  }
   if (markers) {
     const g = new THREE.BufferGeometry();
     g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(markers.count * 3), 3));
@@ -138,6 +153,7 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   window.perfcap = {
     ready: true, frames: frameCount(), fps: meta.fps, title: meta.title,
     audioSeconds: () => (audio ? audio.duration : null),
+    jointColor: (name) => state.jointColors[name] || null,  // linear RGB 0..1 of its error sphere
     besideJointPosition: (name) => {  // in the baseline's own frame (before the page's offset)
       const o = beside.root && beside.root.getObjectByName(name);
       if (!o) return null;
