@@ -144,3 +144,33 @@ def test_joints_are_coloured_by_the_reports_errors(browser, tmp_path):
     assert errors == []
     (tmp_path / "bad.json").write_text('{"per_joint": 3}')
     assert main(["view", str(DEMO_BVH), "--report", str(tmp_path / "bad.json"), "-o", str(tmp_path / "b.html")]) == 2
+
+
+def test_markers_the_solve_dropped_are_told_from_those_it_used(browser, tmp_path):
+    from perfcap.body.c3d import MarkerTake, map_to_layout, read_markers, write_markers
+    from perfcap.body.solve import SolveConfig, load_solver, solve
+
+    t = read_markers(shared_path("data", "mocap", "real", "85_02.c3d"))
+    pos = t.positions[:120].copy()
+    ghost = t.names.index(next(n for n in t.names if n.upper().endswith("LWRA")))
+    pos[50:70, ghost] += [40.0, 0.0, 0.0]  # a marker swapped 40 cm off for 20 frames: the solve must drop it
+    take = MarkerTake(t.names, pos, t.missing[:120], t.rate_hz)
+    write_markers(tmp_path / "take.npz", take)
+    assert main(["body", "solve", str(tmp_path / "take.npz"), "-o", str(tmp_path / "take.glb"), "--fp32"]) == 0
+    solver = load_solver()
+    inliers = solve(solver, *map_to_layout(take, solver.layout), t.rate_hz, SolveConfig(precision="fp32")).solution.inliers
+    assert main(["view", str(tmp_path / "take.glb"), "--markers", str(tmp_path / "take.npz"),
+                 "-o", str(tmp_path / "used.html")]) == 0
+    page, errors = open_page(browser, tmp_path / "used.html")
+    names = [n.split(":")[-1].upper() for n in take.names]
+    for k in (10, 60):
+        page.evaluate(f"perfcap.setFrame({k})")
+        for i, n in enumerate(names):
+            got = page.evaluate(f"perfcap.markerUsed({i})")
+            if n in solver.layout.names:
+                assert got == bool(inliers[k, solver.layout.names.index(n)]), (k, n)
+            else:
+                assert got is None
+    page.evaluate("perfcap.setFrame(60)")
+    assert page.evaluate(f"perfcap.markerUsed({ghost})") is False  # the ghost, drawn red
+    assert errors == []

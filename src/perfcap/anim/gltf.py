@@ -67,9 +67,13 @@ def _bone_mesh(rest_pos: np.ndarray, parents: np.ndarray, free: set[int]) -> tup
 
 
 def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.ndarray, local_pos: np.ndarray,
-                   fps: float, inputs=()) -> Path:
+                   fps: float, inputs=(), used: tuple[list[str], np.ndarray] | None = None) -> Path:
     """Write an animated skeleton: ``local_rot [F, J, 3, 3]`` and ``local_pos [F, J, 3]`` cm (each joint's
-    rotation and position in its parent's frame) at ``fps`` Hz, to ``.glb`` or ``.gltf`` by suffix."""
+    rotation and position in its parent's frame) at ``fps`` Hz, to ``.glb`` or ``.gltf`` by suffix.
+
+    ``used``: the markers the solve used, ``(names, [F, M] bool)``, kept in the scene's extras as
+    ``perfcap_markers``: ``{"names": [...], "used": base64 of numpy.packbits of the [F, M] array}`` (the
+    viewer shows used and dropped markers from it)."""
     import pygltflib as G
 
     p = Path(path)
@@ -123,12 +127,23 @@ def write_skeleton(path: str | os.PathLike, skeleton: Skeleton, local_rot: np.nd
     prim = G.Primitive(attributes=G.Attributes(POSITION=a_pos, JOINTS_0=a_joints, WEIGHTS_0=a_weights), indices=a_idx)
     doc = G.GLTF2(
         asset=G.Asset(version="2.0", generator="perfcap"),
-        scene=0, scenes=[G.Scene(name="take", nodes=roots + [mesh_node])],
+        scene=0, scenes=[G.Scene(name="take", nodes=roots + [mesh_node], extras=_used_extras(used))],
         nodes=nodes, meshes=[G.Mesh(name="bones", primitives=[prim])],
         skins=[G.Skin(name="skeleton", joints=list(range(j)), skeleton=roots[0], inverseBindMatrices=a_ibm)],
         animations=[G.Animation(name="take", samplers=samplers, channels=channels)],
     )
     return buf.save(doc, p, inputs)
+
+
+def _used_extras(used: tuple[list[str], np.ndarray] | None) -> dict:
+    import base64
+
+    if used is None:
+        return {}
+    names, mask = used
+    bits = np.packbits(np.asarray(mask, bool).reshape(-1))
+    return {"perfcap_markers": {"names": list(names), "frames": int(mask.shape[0]),
+                                "used": base64.b64encode(bits.tobytes()).decode("ascii")}}
 
 
 class _Buffers:

@@ -751,6 +751,7 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
         sol = Solution(plan.skeleton, cat("global_rot"), cat("global_pos"), cat("local_rot"), cat("root_pos"),
                        rate_hz, cat("inliers"))
     if whole is not None:
+        kw = {"used": (solver.layout.names, sol.inliers)} if whole is gltf.write_skeleton else {}  # for the viewer
         whole(out, sol.skeleton, sol.local_rot, local_positions(sol.skeleton.offsets, sol.root_pos, solver.root_joint),
-              rate_hz, inputs)
+              rate_hz, inputs, **kw)
     return SolveResult(f, used / (f * solver.layout.num_markers), errs, plan, cfg, sol)

@@ -57,14 +57,18 @@ function show(k) {
   if (beside.root) beside.root.updateMatrixWorld(true);
   state.root.updateMatrixWorld(true);
   if (markers) {  // the frame's observed markers; a missing one is parked out of sight
-    const f = Math.round(state.frame), pos = state.markerPoints.geometry.attributes.position;
+    const f = Math.round(state.frame), geo = state.markerPoints.geometry;
+    const pos = geo.attributes.position, col = geo.attributes.color;
     for (let i = 0; i < markers.count; i++) {
       const o = (f * markers.count + i) * 3;
       const x = markers.xyz[o];
       if (Number.isNaN(x)) pos.setXYZ(i, 0, -1000, 0);
       else pos.setXYZ(i, x, markers.xyz[o + 1], markers.xyz[o + 2]);
+      const u = markerUsed(f, i);  // orange: used by the solve; red: seen but dropped; grey: not known
+      col.setXYZ(i, ...(u === null ? [0.7, 0.7, 0.7] : u ? [1.0, 0.6, 0.2] : [1.0, 0.1, 0.1]));
     }
     pos.needsUpdate = true;
+    col.needsUpdate = true;
   }
   if (state.follow && state.at) {  // the camera keeps its offset from the moving root: a walking take stays in view
     const p = state.follow.getWorldPosition(new THREE.Vector3());
@@ -95,6 +99,14 @@ function tick(now) {
   requestAnimationFrame(tick);
 }
 
+// Which observed markers the solve used, from the scene's extras (perfcap body solve -o take.glb).
+const used = { bits: null, index: null, m: 0 };
+function markerUsed(f, i) {
+  if (!used.bits || used.index[i] < 0) return null;
+  const b = f * used.m + used.index[i];
+  return (used.bits[b >> 3] >> (7 - (b & 7))) & 1 ? true : false;
+}
+
 // Error colours: a sphere on each joint of the report, green at <= 10 mm mean error, red at >= 50 mm.
 function errorColor(mm) {
   const t = Math.max(0, Math.min(1, (mm - 10) / 40));
@@ -113,10 +125,18 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
     joint.add(ball);  // rides with its joint
     state.jointColors[name] = [c.r, c.g, c.b];
   }
+  const info = gltf.scene.userData.perfcap_markers;
+  if (markers && info) {
+    used.bits = Uint8Array.from(atob(info.used), (c) => c.charCodeAt(0));
+    used.m = info.names.length;
+    const where = Object.fromEntries(info.names.map((n, k) => [n.toUpperCase(), k]));
+    used.index = markers.names.map((n) => where[n.split(":").pop().trim().toUpperCase()] ?? -1);
+  }
   if (markers) {
     const g = new THREE.BufferGeometry();
     g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(markers.count * 3), 3));
-    state.markerPoints = new THREE.Points(g, new THREE.PointsMaterial({ color: 0xff9933, size: 0.03 }));
+    g.setAttribute("color", new THREE.BufferAttribute(new Float32Array(markers.count * 3), 3));
+    state.markerPoints = new THREE.Points(g, new THREE.PointsMaterial({ vertexColors: true, size: 0.03 }));
     state.markerPoints.frustumCulled = false;
     scene.add(state.markerPoints);
   }
@@ -160,6 +180,7 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
       const p = o.getWorldPosition(new THREE.Vector3());
       return [p.x - beside.root.position.x, p.y - beside.root.position.y, p.z - beside.root.position.z];
     },
+    markerUsed: (i) => markerUsed(Math.round(state.frame), i),
     markerPosition: (i) => {  // the i-th observed marker as drawn now, null where missing
       if (!markers) return null;
       const p = state.markerPoints.geometry.attributes.position;
