@@ -13,6 +13,7 @@ from perfcap.body.c3d import MarkerTake, read_markers, write_markers
 from perfcap.body.solve import DEFAULT_MODEL, load_solver
 from perfcap.cli.main import main
 from perfcap.config import shared_path
+from perfcap.testing.crafted import Payload
 
 
 @pytest.fixture(scope="module")
@@ -99,22 +100,12 @@ def test_bad_inputs_are_one_clear_error(cmu_slice, tmp_path, capsys):
     assert not list(tmp_path.glob(".x.*"))  # no temp files left behind
 
 
-class _Payload:
-    """An object whose unpickling would run code: it would create the file named by ``path``."""
-
-    def __init__(self, path):
-        self.path = str(path)
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
-
-
 def test_crafted_model_file_is_refused_without_running_code(cmu_slice, tmp_path, capsys):
     import torch
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "solver.pt"
-    torch.save({"model_cfg": {}, "model": {}, "extra": _Payload(marker)}, bad)
+    torch.save({"model_cfg": {}, "model": {}, "extra": Payload(marker)}, bad)
     path, _ = cmu_slice
     assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(bad)]) == 2
     assert "refused" in capsys.readouterr().err and not marker.exists()

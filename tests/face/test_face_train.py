@@ -3,6 +3,7 @@ import numpy as np
 from perfcap.face.labels import save_labels
 from perfcap.face.train import TrainConfig, export_model, load_model, train
 from perfcap.face.model import ModelConfig
+from perfcap.testing.crafted import Payload
 
 
 def test_train_checkpoint_resume_export(tmp_path, labels, franck):
@@ -22,16 +23,6 @@ def test_train_checkpoint_resume_export(tmp_path, labels, franck):
     assert np.isfinite(m(__import__("torch").zeros(1, 1, 96, 96))[0].detach().numpy()).all()
 
 
-class _Payload:
-    """An object whose unpickling would run code: it would create the file named by ``path``."""
-
-    def __init__(self, path):
-        self.path = str(path)
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
-
-
 def test_crafted_face_model_is_refused_without_running_code(tmp_path):
     import pytest
     import torch
@@ -41,7 +32,7 @@ def test_crafted_face_model_is_refused_without_running_code(tmp_path):
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "model.pt"
-    torch.save({"format": "perfcap-face-model", "model": {}, "meta": _Payload(marker)}, bad)
+    torch.save({"format": "perfcap-face-model", "model": {}, "meta": Payload(marker)}, bad)
     with pytest.raises(PerfcapError, match="refused"):
         load_model(bad)
     assert not marker.exists()

@@ -7,6 +7,7 @@ from perfcap.speech import audio, infer, phonemes, rules
 from perfcap.speech.controls import INDEX, lip_aperture
 from perfcap.speech.model import UNet1D, UNetConfig
 from perfcap.speech.evaluate import pearson
+from perfcap.testing.crafted import Payload
 
 
 def test_shipped_model_small_and_loads():
@@ -110,16 +111,6 @@ def test_silence_gives_closed_still_mouth():
     assert lip_aperture(c.values).max() < 0.02 and np.abs(np.diff(c.values, axis=0)).max() < 1e-3
 
 
-class _Payload:
-    """An object whose unpickling would run code: it would create the file named by ``path``."""
-
-    def __init__(self, path):
-        self.path = str(path)
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
-
-
 def test_crafted_model_file_is_refused_without_running_code(tmp_path):
     import pytest
 
@@ -127,7 +118,7 @@ def test_crafted_model_file_is_refused_without_running_code(tmp_path):
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "model.pt"
-    torch.save({"config": {}, "state_dict": {}, "extra": _Payload(marker)}, bad)
+    torch.save({"config": {}, "state_dict": {}, "extra": Payload(marker)}, bad)
     with pytest.raises(PerfcapError, match="not a perfcap speech model"):
         infer.load_model(bad)
     assert not marker.exists()
