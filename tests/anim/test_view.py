@@ -51,6 +51,11 @@ def test_a_solved_take_plays_where_the_bvh_puts_it(browser, tmp_path):
         for j in (0, 5, len(bvh.skeleton.names) - 1):
             got = page.evaluate(f"perfcap.jointPosition({json.dumps(bvh.skeleton.names[j])})")
             assert np.abs(np.array(got) - world[k, j]).max() < 1e-3, (k, bvh.skeleton.names[j])  # 1 mm
+    page.evaluate("perfcap.setFrame(0)")
+    page.click("#play")  # plays: the frame moves on in time
+    page.wait_for_timeout(700)
+    page.click("#play")
+    assert 0 < page.evaluate("perfcap.frame()") < len(world)
     shot = np.frombuffer(page.screenshot(type="png"), np.uint8)
     import cv2
 
@@ -98,8 +103,8 @@ def test_a_solve_is_shown_over_its_observed_markers(browser, tmp_path):
     page, errors = open_page(browser, tmp_path / "take.html")
     k = 60
     page.evaluate(f"perfcap.setFrame({k})")
-    for i in range(len(take.names)):
-        got = page.evaluate(f"perfcap.markerPosition({i})")
+    drawn = page.evaluate(f"[...Array({len(take.names)}).keys()].map((i) => perfcap.markerPosition(i))")
+    for i, got in enumerate(drawn):
         if take.missing[k, i]:
             assert got is None
         else:
@@ -165,8 +170,8 @@ def test_markers_the_solve_dropped_are_told_from_those_it_used(browser, tmp_path
     names = [n.split(":")[-1].upper() for n in take.names]
     for k in (10, 60):
         page.evaluate(f"perfcap.setFrame({k})")
-        for i, n in enumerate(names):
-            got = page.evaluate(f"perfcap.markerUsed({i})")
+        colours = page.evaluate(f"[...Array({len(names)}).keys()].map((i) => perfcap.markerUsed(i))")
+        for n, got in zip(names, colours):
             if n in solver.layout.names:
                 assert got == bool(inliers[k, solver.layout.names.index(n)]), (k, n)
             else:

@@ -94,9 +94,8 @@ function tick(now) {
     show(k);
   }
   state.last = now;
-  controls.update();
   renderer.render(scene, camera);
-  requestAnimationFrame(tick);
+  if (state.playing) requestAnimationFrame(tick);  // idle, the page draws only when something changes
 }
 
 // Which observed markers the solve used, from the scene's extras (perfcap body solve -o take.glb).
@@ -159,6 +158,7 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
   ui.slider.oninput = () => { state.playing = false; ui.play.textContent = "play"; show(parseFloat(ui.slider.value)); };
   ui.play.onclick = () => {
     state.playing = !state.playing;
+    if (state.playing) { state.last = performance.now(); requestAnimationFrame(tick); }
     ui.play.textContent = state.playing ? "pause" : "play";
     if (audio) {
       if (state.playing) {
@@ -187,6 +187,7 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
       return p.getY(i) === -1000 ? null : [p.getX(i), p.getY(i), p.getZ(i)];
     },
     setFrame: (k) => show(k),
+    frame: () => state.frame,
     jointPosition: (name) => {
       const o = state.root.getObjectByName(name);
       return o ? o.getWorldPosition(new THREE.Vector3()).toArray() : null;
@@ -216,5 +217,6 @@ new GLTFLoader().parse(bytes.buffer, "", (gltf) => {
       window.perfcap.besideReady = true;
     }, (err) => { console.error("perfcap view: cannot read the second glTF:", err); });
   }
-  requestAnimationFrame(tick);
+  controls.addEventListener("change", () => renderer.render(scene, camera));
+  renderer.render(scene, camera);
 }, (err) => { console.error("perfcap view: cannot read the glTF:", err); });
