@@ -13,7 +13,7 @@ if [ ${#need[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
 fi
 cd tools/viewer
-if [ ! -f dist/viewer.js ] || [ src/viewer.js -nt dist/viewer.js ] || [ package.json -nt dist/viewer.js ]; then
+if [ ! -f dist/viewer.js ] || [ ! -f dist/video.js ] || [ src/viewer.js -nt dist/viewer.js ] || [ src/video.js -nt dist/video.js ] || [ package.json -nt dist/viewer.js ]; then
   [ -d node_modules/three ] || npm install --no-audit --no-fund --silent
   npm run build --silent >/dev/null
 fi

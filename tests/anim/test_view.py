@@ -179,3 +179,23 @@ def test_markers_the_solve_dropped_are_told_from_those_it_used(browser, tmp_path
     page.evaluate("perfcap.setFrame(60)")
     assert page.evaluate(f"perfcap.markerUsed({ghost})") is False  # the ghost, drawn red
     assert errors == []
+
+
+def test_landmarks_are_drawn_over_their_video(browser, tmp_path):
+    import subprocess
+
+    from perfcap.face.labels import load_labels
+
+    clip = tmp_path / "clip.mp4"  # 3 s of the real face video, its stream copied
+    subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(shared_path("data", "face", "franck.mp4")), "-t", "3",
+                    "-c", "copy", str(clip)], check=True)
+    assert main(["face", "track", str(clip), "-o", str(tmp_path / "lm.csv")]) == 0
+    assert main(["view", str(clip), "--landmarks", str(tmp_path / "lm.csv"), "-o", str(tmp_path / "lm.html")]) == 0
+    lab = load_labels(tmp_path / "lm.csv")
+    page, errors = open_page(browser, tmp_path / "lm.html")
+    for k in (0, 30, int(lab.frames[-1])):
+        assert page.evaluate(f"perfcap.setFrame({k})") == k  # the video seeked to frame k
+        r = int(np.flatnonzero(lab.frames == k)[0])
+        drawn = page.evaluate(f"[...Array({lab.n_points}).keys()].map((i) => perfcap.landmark(i))")
+        assert np.abs(np.array(drawn) - lab.points[r]).max() < 1e-3, k  # pixels, as tracked
+    assert errors == []

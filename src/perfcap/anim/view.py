@@ -24,6 +24,55 @@ from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, require_file
 
 BUNDLE = REPO_ROOT / "tools" / "viewer" / "dist" / "viewer.js"
+VIDEO_BUNDLE = BUNDLE.with_name("video.js")
+VIDEOS = {".mp4": "video/mp4", ".webm": "video/webm"}
+
+VIDEO_PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"><title>{title}</title>
+<style>
+ html, body {{ margin: 0; height: 100%; background: #202428; color: #ddd; font: 13px sans-serif; }}
+ #stage {{ position: absolute; inset: 0 0 44px 0; display: flex; align-items: center; justify-content: center; }}
+ #box {{ position: relative; height: 100%; aspect-ratio: {aspect}; max-width: 100%; }}
+ #box video, #box canvas {{ position: absolute; inset: 0; width: 100%; height: 100%; }}
+ #bar {{ position: absolute; left: 0; right: 0; bottom: 0; height: 44px; display: flex; gap: 8px;
+        align-items: center; padding: 0 10px; background: #15181b; }}
+ #frame {{ flex: 1; }}
+</style></head>
+<body><div id="stage"><div id="box"><video id="video" muted preload="auto" src="data:{mime};base64,{video}"></video>
+<canvas id="overlay"></canvas></div></div>
+<div id="bar"><button id="play">play</button><button id="prev">&lt;</button><button id="next">&gt;</button>
+<input id="frame" type="range" min="0" max="0" step="1" value="0"><span id="label"></span>
+<select id="speed"><option>0.25</option><option>0.5</option><option selected>1</option><option>2</option></select>
+<span>{title}</span></div>
+<script type="application/octet-stream" id="perfcap-landmarks" data-meta="{meta}">{data}</script>
+<script>{bundle}</script>
+</body></html>
+"""
+
+
+def write_video_view(video: str | os.PathLike, landmarks: str | os.PathLike, out: str | os.PathLike,
+                     title: str | None = None) -> Path:
+    """The page of a video with its tracked landmarks (``perfcap face track -o L.csv``) drawn over it,
+    frame by frame: frame k of the labels over the video at k / fps s."""
+    from perfcap.face.labels import load_labels
+    from perfcap.face.video import video_info
+
+    v = require_file(video)
+    mime = VIDEOS.get(v.suffix.lower())
+    if mime is None:
+        raise PerfcapError(f"{v}: the page plays {', '.join(VIDEOS)} video")
+    if not VIDEO_BUNDLE.exists():
+        raise PerfcapError(f"{VIDEO_BUNDLE} is missing: run scripts/setup.sh (it builds the viewer with npm)")
+    info, lab = video_info(v), load_labels(landmarks)
+    xy = np.where(lab.found[:, None, None], lab.points, np.nan).astype(np.float32)
+    meta = {"frames": int(info.n_frames or lab.frames.max() + 1), "fps": float(info.fps), "points": int(lab.n_points),
+            "frame_index": [int(f) for f in lab.frames]}
+    title = title or v.name
+    page = VIDEO_PAGE.format(title=html.escape(title), aspect=f"{info.width} / {info.height}", mime=mime,
+                             video=base64.b64encode(v.read_bytes()).decode("ascii"),
+                             meta=html.escape(json.dumps(meta)), data=base64.b64encode(xy.tobytes()).decode("ascii"),
+                             bundle=VIDEO_BUNDLE.read_text().replace("</script", "<\\/script"))
+    return write_text_atomic(out, page, inputs=[v, landmarks])
 INPUTS = (".glb", ".gltf", ".bvh", ".bvh.gz")
 AUDIO = {".wav": "audio/wav", ".ogg": "audio/ogg", ".flac": "audio/flac", ".mp3": "audio/mpeg"}
 

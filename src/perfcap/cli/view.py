@@ -6,9 +6,13 @@ from perfcap.cli.common import add_output, check_suffix
 
 
 def cmd_view(a) -> int:
-    from perfcap.anim.view import write_view
+    from perfcap.anim.view import write_video_view, write_view
 
     check_suffix(a.output, (".html",))
+    if a.landmarks:
+        write_video_view(a.result, a.landmarks, a.output, a.title)
+        print(f"wrote {a.output}")
+        return 0
     markers = None
     if a.markers:
         import numpy as np
@@ -24,12 +28,14 @@ def cmd_view(a) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("view", help="one self-contained web page that plays a result (offline)")
-    p.add_argument("result", help="a solved take or talking head as .glb/.gltf, or a .bvh")
+    p.add_argument("result", help="a solved take or talking head as .glb/.gltf, or a .bvh; or a video (.mp4) with --landmarks")
     add_output(p, "the page (.html)", required=True)
     p.add_argument("--title", default=None, help="the page's title (default: the result's file name)")
     p.add_argument("--audio", default=None, help="a sound file to play with it (a talking head's line)")
     p.add_argument("--beside", default=None,
                    help="a second result of the same take (e.g. a baseline's solve), drawn beside it in blue")
+    p.add_argument("--landmarks", default=None,
+                   help="the landmarks 'perfcap face track' wrote for the video RESULT (.csv, .json): drawn over it")
     p.add_argument("--report", default=None,
                    help="a 'perfcap body evaluate --report' JSON: each joint coloured by its mean position error")
     p.add_argument("--markers", default=None,
