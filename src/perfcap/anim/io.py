@@ -29,6 +29,8 @@ def check_output(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = (
     return out_p
 
 
+# a write that fails for one of these is the user's to fix (disk, permissions), said in one line
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG, errno.EIO}
 PARTIAL = ".partial"  # the suffix of a file being written; it is renamed onto its name when complete
 
 
@@ -88,8 +90,6 @@ def atomic_path(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = ()
         if tmp_p.exists():
             tmp_p.unlink()
 
-
-_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG, errno.EIO}
 
 
 def write_text_atomic(out: str | os.PathLike, text: str, inputs: Iterable[str | os.PathLike] = ()) -> Path:

@@ -1,4 +1,4 @@
-"""``perfcap view RESULT -o view.html``: thin CLI over :mod:`perfcap.anim.view`."""
+"""``perfcap view RESULT -o view.html``: thin CLI over :mod:`perfcap.view`."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from perfcap.cli.common import add_output, check_suffix
 
 
 def cmd_view(a) -> int:
-    from perfcap.anim.view import write_video_view, write_view
+    from perfcap.view import write_video_view, write_view
 
     check_suffix(a.output, (".html",))
     if a.landmarks:
