@@ -13,6 +13,7 @@ from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "face" / "franck.pt"
+DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
 DEFAULT_LABELS = REPO_ROOT / "models" / "face" / "franck_labels.npz"
 LABEL_SUFFIXES = (".csv", ".csv.gz", ".json", ".npz", ".pts")
 OVERLAY_SUFFIXES = (".mp4", ".mov", ".mkv")
@@ -73,6 +74,27 @@ def _train(a: argparse.Namespace) -> int:
     return 0
 
 
+def _fit_actor(a: argparse.Namespace) -> int:
+    from perfcap.face.actor import fit_actor, format_report, summary_line
+
+    positive("--steps", a.steps)
+    positive("--threads", a.threads)
+    if a.report:
+        check_suffix(a.report, JSON)
+    if a.labels:
+        require_path(a.labels)
+    rep = fit_actor(a.video, a.output, steps=a.steps, labels=a.labels, base=a.base, work_dir=a.work_dir,
+                    threads=a.threads, progress=not a.quiet, lr=a.lr, batch=a.batch, fp32=a.fp32)
+    print(summary_line(rep))
+    print(format_report(rep))
+    if a.report:
+        from perfcap.anim.io import write_text_atomic
+
+        write_text_atomic(a.report, json.dumps(rep, indent=1, default=str) + "\n", inputs=[a.video])
+        print(f"wrote {a.report}")
+    return 0
+
+
 def _track(a: argparse.Namespace) -> int:
     from perfcap.face.track import Tracker, write_outputs
 
@@ -117,6 +139,90 @@ def _evaluate(a: argparse.Namespace) -> int:
     return 0
 
 
+def _render(a: argparse.Namespace) -> int:
+    from perfcap.face.synth import generate, save_renders
+
+    positive("--n", a.n)
+    data = generate(a.n, seed=a.seed, size=a.size, real_backgrounds=not a.no_real_backgrounds, progress=not a.quiet)
+    paths = save_renders(data, a.output, pngs=a.png)
+    print(f"rendered {a.n} faces ({a.size} px) -> {a.output} ({', '.join(p.name for p in paths)})")
+    return 0
+
+
+def _rig(a: argparse.Namespace) -> int:
+    from perfcap.anim.curves import write
+    from perfcap.face.rig import rig_video, write_preview
+
+    require_file(a.video)
+    require_file(a.model)
+    check_suffix(a.output, (".json", ".csv", ".tsv"))
+    if a.preview:
+        check_suffix(a.preview, OVERLAY_SUFFIXES)
+    lab = None
+    if a.landmarks:
+        from perfcap.face.labels import load_labels
+
+        if a.method != "fit":
+            raise PerfcapError("--landmarks feeds the fitting path: give --method fit too")
+        require_path(a.landmarks)
+        lab = load_labels(a.landmarks)
+    res = rig_video(a.video, a.model, method=a.method, smooth=a.smooth, start=a.start, stop=_stop(a),
+                    threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score)
+    write(res.to_curves(a.names), a.output, inputs=[a.video, a.model])
+    n, nf = len(res.frames), int(res.found.sum())
+    print(f"rigged {n} frames ({nf} found, {n - nf} lost; method {a.method}) at {res.fps_processing:.0f} "
+          f"frames/s -> {a.output}")
+    if a.preview:
+        write_preview(a.video, res, a.preview)
+        print(f"preview -> {a.preview}")
+    if nf == 0:
+        raise PerfcapError(f"no face found in any frame of {a.video}")
+    return 0
+
+
+def _train_rig(a: argparse.Namespace) -> int:
+    from perfcap.face.model import RigConfig
+    from perfcap.face.rig_train import RigTrainConfig, export_rig, train_rig
+
+    if a.export:
+        check_suffix(a.export, (".pt",))
+    cfg = RigTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
+                         threads=a.threads, eval_every=a.eval_every, model=RigConfig(size=a.size))
+    s = train_rig(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet)
+    best = Path(a.output) / "best.pt"
+    src = best if best.exists() else Path(a.output) / "ckpt.pt"
+    if a.export:
+        export_rig(src, a.export)
+        print(f"exported {src} -> {a.export}")
+    print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
+    return 0
+
+
+def _evaluate_rig(a: argparse.Namespace) -> int:
+    from perfcap.face.evaluate_rig import CLIPS, evaluate_rig, format_report
+
+    require_file(a.model)
+    if a.renders:
+        require_path(a.renders)
+    if a.tracker:
+        require_file(a.tracker)
+    if a.report:
+        check_suffix(a.report, JSON)
+    clips = CLIPS if a.clips is None else [c for c in a.clips if c != "none"]
+    unknown = sorted(set(clips) - set(CLIPS))
+    if unknown:
+        raise PerfcapError(f"unknown clip(s) {', '.join(unknown)} (have {', '.join(CLIPS)}, or none)")
+    rep = evaluate_rig(a.model, a.renders, methods=a.methods, clips=clips, tracker_model=a.tracker,
+                       photos=not a.no_photos, render_limit=a.limit)
+    print(format_report(rep))
+    if a.report:
+        from perfcap.anim.io import write_text_atomic
+
+        write_text_atomic(a.report, json.dumps(rep, indent=1) + "\n", inputs=[a.model])
+        print(f"wrote {a.report}")
+    return 0
+
+
 def _range_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--start", type=int, default=0, help="first frame")
     add_max_frames(q, "at most this many frames from --start (default: to the end)")
@@ -124,7 +230,7 @@ def _range_args(q: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("face", help="facial landmark tracking: label, train, track, evaluate")
+    p = sub.add_parser("face", help="facial capture: landmark tracking, rig controls, synthetic faces")
     fs = commands(p, "face_cmd")
 
     q = fs.add_parser("label", help="label frames with mediapipe face mesh (needs .venv-labeller)")
@@ -157,6 +263,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=_train)
 
+    from perfcap.face import actor  # standard library only at import: the defaults, no torch
+
+    q = fs.add_parser("fit-actor", help="a new actor in one command: label a video, fine-tune the shipped "
+                      "tracker on it, export it, report base vs fine-tuned NME")
+    q.add_argument("video", help="the actor's video")
+    add_output(q, "the fine-tuned model (.pt); its card NAME.card.md (and, when labelled here, NAME_labels.npz) "
+               "go beside it", required=True)
+    q.add_argument("--labels", help=LABELS_HELP + " (default: label the video with the teacher, mediapipe face "
+                   "mesh, which needs .venv-labeller)")
+    q.add_argument("--steps", type=int, default=actor.DEFAULT_STEPS, help="fine-tuning steps")
+    q.add_argument("--base", default=str(DEFAULT_MODEL), help="model to start from (default: the shipped "
+                   "models/face/franck.pt)")
+    q.add_argument("--lr", type=float, default=actor.DEFAULT_LR, help="peak learning rate")
+    q.add_argument("--batch", type=int, default=actor.BATCH, help="crops per step")
+    q.add_argument("--work-dir", help="keep the checkpoints here (a rerun resumes from its ckpt.pt; "
+                   "default: a temporary folder, removed)")
+    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
+    add_threads(q)
+    add_report(q)
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_fit_actor)
+
     q = fs.add_parser("track", help="track landmarks through a video")
     q.add_argument("video", help="the video to track")
     add_output(q, "landmarks: .csv (a .json beside it too) or .json (a .csv beside it too)", required=True)
@@ -168,6 +296,64 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_threads(q)
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=_track)
+
+    q = fs.add_parser("rig", help="rig controls (53 blend shape weights, ARKit names) and head pose per frame")
+    q.add_argument("video", help="the video to read")
+    add_output(q, "curves: .json, .csv or .tsv (the speech stage's formats)", required=True)
+    q.add_argument("--method", default="cnn", choices=["cnn", "fit"],
+                   help="cnn: the image-to-rig network; fit: landmarks fitted by least squares")
+    q.add_argument("--model", default=str(DEFAULT_RIG), help="rig model (default: the shipped models/face/rig.pt)")
+    q.add_argument("--landmarks", help="with --method fit: tracked landmarks to fit (" + LABELS_HELP + "; "
+                   "default: the rig network's own)")
+    q.add_argument("--preview", help="also a video of the input beside the ICT head it drives (.mp4, .mov, .mkv)")
+    q.add_argument("--smooth", type=float, default=1.0, help="one-euro filter strength (0: off)")
+    q.add_argument("--min-score", type=float, default=0.5, help="face score below this marks a frame lost")
+    q.add_argument("--names", default="arkit", choices=["arkit", "ict"], help="control names in the output")
+    _range_args(q)
+    add_threads(q)
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_rig)
+
+    q = fs.add_parser("train-rig", help="train the image-to-rig CNN on renders (perfcap face render)")
+    q.add_argument("renders", nargs="+", help="training folders written by perfcap face render")
+    q.add_argument("--val", required=True, help="validation folder (picks the checkpoint)")
+    add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default="runs/face_rig", metavar="FOLDER")
+    q.add_argument("--steps", type=int, default=5000, help="training steps")
+    q.add_argument("--batch", type=int, default=96, help="crops per step")
+    q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
+    q.add_argument("--size", type=int, default=96, help="crop side in pixels")
+    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
+    q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
+    add_threads(q)
+    q.add_argument("--eval-every", type=int, default=500, help="validate (and keep the best) every N steps")
+    q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    q.add_argument("--export", help="also write the shipped model (fp16) here at the end (.pt)")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_train_rig)
+
+    q = fs.add_parser("evaluate-rig", help="rig accuracy: held-out renders, real video and photos vs MediaPipe")
+    q.add_argument("--model", default=str(DEFAULT_RIG), help="rig model (default: the shipped models/face/rig.pt)")
+    q.add_argument("--renders", help="held-out renders (a perfcap face render folder): MAE and rotation error")
+    q.add_argument("--limit", type=int, default=None, help="at most this many renders")
+    q.add_argument("--methods", nargs="+", default=["cnn", "fit"], choices=["cnn", "fit"], help="paths to compare")
+    q.add_argument("--clips", nargs="+", default=None,
+                   help="which of ../shared/data/face/more/videos (default: all five; 'none': franck only)")
+    q.add_argument("--tracker", help="also fit franck's landmarks from this per-actor tracker (e.g. models/face/franck.pt)")
+    q.add_argument("--no-photos", action="store_true", help="skip the neutral/smiling photo pairs")
+    add_report(q)
+    q.set_defaults(func=_evaluate_rig)
+
+    q = fs.add_parser("render", help="synthetic faces (ICT head) with their exact rig weights, pose, landmarks")
+    q.add_argument("--n", type=int, required=True, help="how many faces")
+    add_output(q, "folder: renders.npz, contact_sheet.png (and images/, labels.csv with --png)", metavar="FOLDER",
+               required=True)
+    q.add_argument("--seed", type=int, default=0, help="the draws (training, validation and test sets differ)")
+    q.add_argument("--size", type=int, default=144, help="rendered window side in pixels")
+    q.add_argument("--png", action="store_true", help="also one PNG per face and a labels.csv")
+    q.add_argument("--no-real-backgrounds", action="store_true",
+                   help="plain, noise and ramp backgrounds only (no frames of ../shared's franck.mp4)")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_render)
 
     q = fs.add_parser("evaluate", help="NME, failure rate, jitter, speed, robustness on the test split")
     q.add_argument("video", help="the video the labels are of")

@@ -127,9 +127,15 @@ def val_nme(model: LandmarkNet, images: np.ndarray, pts: np.ndarray, bf16: bool 
 
 def train(
     video: str | os.PathLike, labels: Labels, out_dir: str | os.PathLike, cfg: TrainConfig,
-    resume: bool = True, progress: bool = True,
+    resume: bool = True, progress: bool = True, init: str | os.PathLike | None = None,
 ) -> dict:
-    """Train; returns a summary dict (also written to ``out_dir/summary.json``)."""
+    """Train; returns a summary dict (also written to ``out_dir/summary.json``).
+
+    ``init``: a shipped model or a training checkpoint to start from (fine-tuning): its weights and its
+    :class:`ModelConfig` replace ``cfg.model``; the optimiser and the schedule start fresh. Its landmark
+    count must be that of ``labels``. An existing ``ckpt.pt`` in ``out_dir`` (with ``resume``) still wins:
+    the run resumes there, so an interrupted fine-tune goes on where it stopped.
+    """
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -142,6 +148,13 @@ def train(
     va = lab.subset((lab.frames >= sp["val"][0]) & (lab.frames < sp["val"][1]))
     if len(tr.frames) < 1:
         raise PerfcapError(f"no labelled frames in the training split (frames {sp['train'][0]}-{sp['train'][1] - 1})")
+    start = None
+    if init is not None:
+        start, _ = load_model(init)
+        if start.cfg.n_points != lab.n_points:
+            raise PerfcapError(f"{init}: the model has {start.cfg.n_points} landmarks, the labels have "
+                               f"{lab.n_points}; fine-tuning needs the same landmark set")
+        cfg.model = start.cfg
     cfg.model.n_points = lab.n_points
     # validation: every 4th labelled val frame keeps it quick
     va = va.subset(np.arange(len(va.frames)) % 4 == 0)
@@ -153,6 +166,9 @@ def train(
     del imgs
 
     model = LandmarkNet(cfg.model)
+    if start is not None:
+        model.load_state_dict(start.state_dict())  # float32 copies (a shipped model stores fp16)
+        del start
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
@@ -171,6 +187,8 @@ def train(
     meta = {"video": Path(video).name, "n_frames": n_frames, "split": sp, "train_frames": len(tr.frames),
             "val_frames": len(va.frames), "labels_meta": labels.meta, "width": info.width, "height": info.height,
             "fps": info.fps}
+    if init is not None:
+        meta["init"] = Path(init).name
 
     def save(path: Path, extra: dict | None = None) -> None:
         st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
@@ -236,27 +254,34 @@ def train(
     return summary
 
 
-def export_model(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
+def export_model(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True,
+                 fmt: str = "perfcap-face-model", what: str = "a perfcap face training checkpoint") -> Path:
     """Write the shipped form of a checkpoint: weights (fp16 when ``half``), model config, metadata."""
-    st = load_checkpoint(ckpt, "a perfcap face training checkpoint")
+    st = load_checkpoint(ckpt, what)
     sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
-    pkg = {"format": "perfcap-face-model", "version": 1, "model": sd, "model_config": st["model_config"],
+    pkg = {"format": fmt, "version": 1, "model": sd, "model_config": st["model_config"],
            "meta": st["meta"], "step": st["step"], "train_time_s": st.get("time_s"), "history": st["history"]}
     with atomic_path(out, [ckpt]) as tmp:
-        torch.save(pkg, tmp)
+        torch.save(plain(pkg), tmp)
     return Path(out)
 
 
-def load_model(path: str | os.PathLike) -> tuple[LandmarkNet, dict]:
-    """A shipped model or a training checkpoint -> ``(model in eval mode, float32), package dict``."""
+def load_net(path: str | os.PathLike, net, config_cls, what: str) -> tuple[torch.nn.Module, dict]:
+    """A shipped model or a training checkpoint -> ``(net(config) in eval mode, float32, package dict)``;
+    configs whose sizes cannot build a network are refused."""
     p = Path(path)
     if not p.exists():
-        raise no_such(p, hint="a face model")
-    from perfcap.modelfile import build_model, config_from, load_checkpoint
+        raise no_such(p, hint=what)
+    from perfcap.modelfile import build_model, config_from
 
-    what = "a perfcap face model"
     st = load_checkpoint(p, what)  # tensors and plain data: no code runs on load
-    cfg = config_from(ModelConfig, st.get("model_config"), p, what)
-    if cfg.size < 2 ** (len(cfg.widths) + 1) or min(cfg.widths + (cfg.stem, cfg.blocks, cfg.hidden, cfg.n_points)) < 1:
+    cfg = config_from(config_cls, st.get("model_config"), p, what)
+    sizes = [v for v in vars(cfg).values() if isinstance(v, int)] + list(cfg.widths)
+    if cfg.size < 2 ** (len(cfg.widths) + 1) or min(sizes) < 1:
         raise PerfcapError(f"{p}: not {what} (config out of range: {cfg})")
-    return build_model(lambda: LandmarkNet(cfg), st.get("model"), p, what), st
+    return build_model(lambda: net(cfg), st.get("model"), p, what), st
+
+
+def load_model(path: str | os.PathLike) -> tuple[LandmarkNet, dict]:
+    """A shipped landmark model or a training checkpoint -> ``(model in eval mode, float32), package``."""
+    return load_net(path, LandmarkNet, ModelConfig, "a perfcap face model")

@@ -31,9 +31,11 @@ def base_columns(base: str) -> list[int]:
 
 
 def arkit_name(name: str) -> str:
-    """ICT spelling to ARKit spelling: ``mouthSmile_L`` -> ``mouthSmileLeft``; ``cheekPuff_L`` -> ``cheekPuff``."""
-    if name.startswith("cheekPuff"):
-        return "cheekPuff"
+    """ICT spelling to ARKit spelling: ``mouthSmile_L`` -> ``mouthSmileLeft``; ``cheekPuff_L`` and
+    ``browInnerUp_L`` -> ``cheekPuff``, ``browInnerUp`` (ARKit has one of each)."""
+    for single in ("cheekPuff", "browInnerUp"):
+        if name.startswith(single):
+            return single
     if name.endswith("_L"):
         return name[:-2] + "Left"
     if name.endswith("_R"):

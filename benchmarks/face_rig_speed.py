@@ -1,0 +1,44 @@
+"""Speed of ``perfcap face rig`` (the CNN path): decode + crop + rig network + tracking + translation solve +
+smoothing, the whole loop the CLI runs, on franck's test split.
+
+    .venv/bin/python benchmarks/face_rig_speed.py [--model M] [--frames 600] [--threads 1 2]
+
+Prints frames/s per thread count (wall clock, best of ``--repeat`` runs on a shared machine) and frames per
+CPU-second (what the loop costs by itself), with the CPU's name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+from perfcap.config import cpu_name, shared_path
+from perfcap.face.rig import DEFAULT_RIG, rig_video
+from perfcap.face.train import time_split
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default=str(DEFAULT_RIG))
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--method", default="cnn", choices=["cnn", "fit"])
+    ap.add_argument("--repeat", type=int, default=2)
+    a = ap.parse_args()
+    video = shared_path("data", "face", "franck.mp4")
+    s0 = time_split(4800)["test"][0]
+    print(f"cpu: {cpu_name()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    for th in a.threads:
+        best, best_cpu = 0.0, 0.0
+        for _ in range(a.repeat):
+            t, c = time.perf_counter(), time.process_time()
+            r = rig_video(video, a.model, method=a.method, start=s0, stop=s0 + a.frames, threads=th)
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            best, best_cpu = max(best, len(r.frames) / wall), max(best_cpu, len(r.frames) / cpu)
+        print(f"face rig --method {a.method}, threads {th}: {best:.0f} frames/s wall (model load included), "
+              f"{best_cpu:.0f} frames per CPU-second; found {int(r.found.sum())}/{len(r.frames)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,224 @@
+"""How well rig controls are read: on held-out renders (exact truth) and on real faces against a second
+system (MediaPipe FaceLandmarker's blendshapes, :mod:`perfcap.face.reference`).
+
+Everything runs the path ``perfcap face rig`` runs: the face found and tracked by the rig network itself,
+the assumed camera, the default smoothing. Renders are read as still images (:func:`perfcap.face.rig.rig_image`:
+searched for, then re-cropped on the network's own landmarks); a figure with crops from the true landmarks
+is an extra, labelled ``oracle crop``.
+
+On real video the figure is Pearson r per control between perfcap's curve and MediaPipe's, over the frames both
+found, and blink events matched (a blink: a run of frames with ``eyeBlink`` > 0.5; two match when they
+overlap after widening each by ``BLINK_SLACK`` frames). Photos: the smile control (mean of the two sides)
+must tell each person's smiling photo from the neutral one (AUC over all 120 photos, MediaPipe's own beside).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from perfcap.config import shared_path
+from perfcap.face.pose import rotation_error_deg
+
+BLINK_SLACK = 2
+KEY = {"jawOpen": ["jawOpen"], "eyeBlink_L": ["eyeBlink_L"], "eyeBlink_R": ["eyeBlink_R"],
+       "smile": ["mouthSmile_L", "mouthSmile_R"]}
+BARS = {"jawOpen franck": 0.8, "jawOpen others": 0.7, "eyeBlink": 0.7, "smile": 0.6, "photo AUC": 0.9,
+        "renders MAE": 0.05, "renders rotation deg": 3.0}
+CLIPS = ["liveportrait_d3", "liveportrait_d6", "liveportrait_d9", "liveportrait_d13",
+         "mediapipe_selfie_segmentation_web"]
+
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    if len(a) < 3 or a.std() < 1e-9 or b.std() < 1e-9:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def events(x: np.ndarray, threshold: float = 0.5) -> list[tuple[int, int]]:
+    """Runs ``[start, stop)`` of frames where ``x [N]`` exceeds ``threshold``."""
+    on = np.concatenate([[False], np.nan_to_num(x) > threshold, [False]])
+    d = np.flatnonzero(np.diff(on.astype(int)))
+    return list(zip(d[::2], d[1::2]))
+
+
+def match_events(pred: list, ref: list, slack: int = BLINK_SLACK) -> dict:
+    """Precision, recall, F1 of predicted events against reference events (overlap within ``slack``)."""
+    def hit(e, others):
+        return any(e[0] - slack < o[1] and o[0] - slack < e[1] for o in others)
+
+    tp_p = sum(hit(e, ref) for e in pred)
+    tp_r = sum(hit(e, pred) for e in ref)
+    p = tp_p / len(pred) if pred else float("nan")
+    r = tp_r / len(ref) if ref else float("nan")
+    f = 2 * p * r / (p + r) if pred and ref and p + r > 0 else (0.0 if pred or ref else float("nan"))
+    return {"precision": p, "recall": r, "f1": f, "n_pred": len(pred), "n_ref": len(ref)}
+
+
+def _col(names: list[str], values: np.ndarray, keys: list[str]) -> np.ndarray:
+    return np.mean([values[:, names.index(k)] for k in keys], axis=0)
+
+
+def compare(names: list[str], values: np.ndarray, found: np.ndarray, ref_names: list[str],
+            ref_values: np.ndarray, ref_found: np.ndarray) -> dict:
+    """Per-control r (ICT names both have), the key controls, blink events; over frames both found."""
+    both = found & ref_found
+    per = {}
+    for n in ref_names:
+        if n in names:
+            per[n] = pearson(values[both, names.index(n)], ref_values[both, ref_names.index(n)])
+    key = {k: pearson(_col(names, values[both], ks), _col(ref_names, ref_values[both], ks)) for k, ks in KEY.items()}
+    blinks = {}
+    for side in ("L", "R"):
+        a = np.where(both, values[:, names.index(f"eyeBlink_{side}")], 0)
+        b = np.where(both, ref_values[:, ref_names.index(f"eyeBlink_{side}")], 0)
+        blinks[side] = match_events(events(a), events(b))
+    finite = [v for v in per.values() if np.isfinite(v)]
+    return {"frames": int(len(found)), "found": int(found.sum()), "both_found": int(both.sum()), "key_r": key,
+            "mean_r": float(np.mean(finite)) if finite else float("nan"), "per_control_r": per, "blinks": blinks}
+
+
+def evaluate_video(video: str | os.PathLike, ref_stem: str, model, method: str = "cnn", landmarks=None,
+                   threads: int = 1) -> dict:
+    """Rig a whole video the CLI's way and compare it with the shipped MediaPipe reading ``ref_stem``."""
+    from perfcap.face.reference import shipped, to_ict_names
+    from perfcap.face.rig import rig_video
+
+    ref = shipped(ref_stem)
+    res = rig_video(video, model, method=method, threads=threads, landmarks=landmarks)
+    rn, rv = to_ict_names(ref.names, ref.scores.astype(np.float32))
+    rows = {int(f): k for k, f in enumerate(ref.frames)}
+    sel = np.array([rows.get(int(f), -1) for f in res.frames])
+    ref_found = (sel >= 0) & np.where(sel >= 0, ref.found[np.maximum(sel, 0)], False)
+    out = compare(res.names, res.weights, res.found, rn, rv[np.maximum(sel, 0)], ref_found)
+    out["fps_processing"] = res.fps_processing
+    return out
+
+
+def photo_list() -> list[Path]:
+    return sorted(shared_path("data", "face", "more", "images").glob("frl_*.jpg"))
+
+
+def evaluate_photos(model, method: str = "cnn") -> dict:
+    """Smile AUC on the neutral/smiling photo pairs (each photo read as a still image), MediaPipe's beside."""
+    import cv2
+
+    from perfcap.face.reference import auc, photo_pairs, shipped, smile
+    from perfcap.face.rig import RigTracker, rig_image
+
+    tr = RigTracker(model)
+    names = tr.names
+    s, found = {}, {}
+    for p in photo_list():
+        rgb = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+        if method == "fit":
+            w, _, ok = _fit_still(rgb, tr)
+        else:
+            w, _, ok = rig_image(rgb, tr)
+        s[p.name] = float(np.mean([w[names.index("mouthSmile_L")], w[names.index("mouthSmile_R")]]))
+        found[p.name] = ok
+    ref = shipped("photos_mediapipe")
+    people, neutral, smiling = photo_pairs(ref)
+    ref_smile = smile(ref)
+    ours_n = np.array([s[ref.images[i]] for i in neutral])
+    ours_s = np.array([s[ref.images[i]] for i in smiling])
+    return {"photos": len(s), "found": int(sum(found.values())), "auc": auc(ours_s, ours_n),
+            "pairs_ordered": float(np.mean(ours_s > ours_n)), "mediapipe_auc": auc(ref_smile[smiling], ref_smile[neutral])}
+
+
+def _fit_still(rgb: np.ndarray, tr) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The fitting path on one image: the rig network's landmarks, fitted."""
+    from perfcap.face.crop import crop_from_points
+    from perfcap.face.fit import fit_video
+
+    crop, p, sc = tr.acquire(rgb)
+    if crop is None or sc < tr.min_score:
+        return np.zeros(53, np.float32), np.zeros(6, np.float32), False
+    for _ in range(2):
+        p, sc = tr.infer(rgb, crop_from_points(p))
+    fr = fit_video(p[None], np.array([True]), rgb.shape[1], rgb.shape[0], 30.0)
+    return np.nan_to_num(fr.weights[0]), np.nan_to_num(fr.pose[0]), bool(fr.found[0])
+
+
+def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = None) -> dict:
+    """Held-out renders: per-control MAE and head rotation error (deg), each render read as a still image
+    (the user path); the same with crops from the true landmarks as the labelled extra."""
+    from perfcap.face.rig import RigTracker, rig_image
+    from perfcap.face.rig_train import load_renders, validate
+    from perfcap.face.pose import Camera
+
+    r = load_renders([render_dir])
+    n = len(r) if limit is None else min(limit, len(r))
+    tr = RigTracker(model)
+    err, rot, found = [], [], []
+    for i in range(n):
+        cam = Camera(float(r.camera[i, 0]), float(r.camera[i, 1]), float(r.camera[i, 2]), r.images.shape[2],
+                     r.images.shape[1])
+        w, pose, ok = rig_image(r.images[i], tr, camera=cam)
+        found.append(ok)
+        err.append(np.abs(w - r.weights[i]))
+        rot.append(float(rotation_error_deg(pose[:3], r.pose[i, :3])))
+    err_a, rot_a, f = np.array(err), np.array(rot), np.array(found)
+    oracle = validate(tr.model, type(r)(r.images[:n], r.landmarks[:n], r.weights[:n], r.pose[:n], r.camera[:n],
+                                        r.names))
+    return {"renders": n, "found": int(f.sum()), "weights_mae": float(err_a[f].mean()) if f.any() else float("nan"),
+            "per_control_mae": dict(zip(r.names, err_a[f].mean(0).tolist())) if f.any() else {},
+            "rotation_deg": float(rot_a[f].mean()) if f.any() else float("nan"),
+            "rotation_deg_median": float(np.median(rot_a[f])) if f.any() else float("nan"),
+            "oracle_crop": oracle}
+
+
+def evaluate_rig(model, render_dir: str | os.PathLike | None = None, methods=("cnn", "fit"),
+                 clips: list[str] | None = None, tracker_model: str | os.PathLike | None = None,
+                 photos: bool = True, render_limit: int | None = None, max_frames: int | None = None) -> dict:
+    """The whole report: renders, franck and the other clips per method, photos per method."""
+    rep: dict = {"model": str(model), "methods": list(methods)}
+    if render_dir is not None:
+        rep["renders"] = evaluate_renders(model, render_dir, render_limit)
+    vids = {"franck": (shared_path("data", "face", "franck.mp4"), "franck_mediapipe")}
+    for c in CLIPS if clips is None else clips:
+        vids[c] = (shared_path("data", "face", "more", "videos", c + ".mp4"), f"more_{c}_mediapipe")
+    rep["video"] = {}
+    for name, (path, stem) in vids.items():
+        for m in methods:
+            rep["video"][f"{name} {m}"] = evaluate_video(path, stem, model, m)
+        if name == "franck" and tracker_model is not None and "fit" in methods:
+            from perfcap.face.track import Tracker
+
+            lab = Tracker(tracker_model).track_video(path).labels()
+            rep["video"]["franck fit (franck tracker landmarks)"] = evaluate_video(path, stem, model, "fit", landmarks=lab)
+    if photos:
+        rep["photos"] = {m: evaluate_photos(model, m) for m in methods}
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    """The report as the text table the closing notes quote."""
+    lines = []
+    if "renders" in rep:
+        r = rep["renders"]
+        o = r["oracle_crop"]
+        lines += [f"held-out renders ({r['renders']}, read as still images): found {r['found']}, weights MAE "
+                  f"{r['weights_mae']:.4f} (bar <= 0.05), head rotation {r['rotation_deg']:.2f} deg mean, "
+                  f"{r['rotation_deg_median']:.2f} median (bar <= 3)",
+                  f"  oracle crop (true landmarks): weights MAE {o['weights_mae']:.4f}, rotation "
+                  f"{o['rotation_deg']:.2f} deg", ""]
+    lines.append("real video against MediaPipe's blendshapes (Pearson r over frames both found)")
+    lines.append(f"{'video / method':44s} {'found':>11s} {'jawOpen':>8s} {'blinkL':>7s} {'blinkR':>7s} {'smile':>6s} "
+                 f"{'mean r':>7s} {'blink F1 L/R':>13s}")
+    for k, v in rep.get("video", {}).items():
+        kr = v["key_r"]
+        b = v["blinks"]
+        lines.append(f"{k:44s} {v['found']:>5d}/{v['frames']:<5d} {kr['jawOpen']:8.3f} {kr['eyeBlink_L']:7.3f} "
+                     f"{kr['eyeBlink_R']:7.3f} {kr['smile']:6.3f} {v['mean_r']:7.3f} "
+                     f"{b['L']['f1']:6.2f}/{b['R']['f1']:<6.2f}")
+    if "photos" in rep:
+        lines.append("")
+        for m, p in rep["photos"].items():
+            lines.append(f"photos, {m}: smile AUC {p['auc']:.3f} (bar >= 0.9; MediaPipe {p['mediapipe_auc']:.3f}), "
+                         f"pairs ordered {p['pairs_ordered']:.2f}, found {p['found']}/{p['photos']}")
+    return "\n".join(lines)

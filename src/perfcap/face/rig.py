@@ -1,0 +1,276 @@
+"""Image to rig controls: per-frame expression weights (ICT's 53, ARKit names on export) and head pose.
+
+Two methods, one output (:class:`RigResult`):
+- ``cnn`` (the talk's "fully automatic capture"): :class:`RigTracker` runs the image-to-rig network on a
+  crop of each frame. It tracks by itself, like the landmark tracker (:mod:`perfcap.face.track`, whose loop
+  it reuses): the crop of frame ``t`` comes from the landmarks the network gave for frame ``t-1``, a face
+  score below ``min_score`` marks the frame lost, and lost frames are searched anew over a grid of windows.
+  The head rotation comes from the network as the crop shows it, turned back into the camera frame
+  (:func:`perfcap.face.pose.head_from_view`); the translation is the least-squares fit of the model's
+  landmarks to the network's (:func:`perfcap.face.pose.solve_translation`).
+- ``fit`` (the classic path): tracked 2D landmarks to weights and pose by regularised least squares
+  (:mod:`perfcap.face.fit`), landmarks from the rig network (any face) or from a per-actor tracker model.
+
+Lost frames have ``found`` 0; their weights and pose hold the last found frame's values (0 before the
+first), so a rig that plays the curves holds still rather than snapping, and the ``found`` channel says
+which frames to distrust. The camera is assumed (:meth:`Camera.default`: 55 deg across the longer side)
+unless given; only the translation depends much on it.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from perfcap.anim.curves import Curves
+from perfcap.anim.filters import one_euro
+from perfcap.config import REPO_ROOT
+from perfcap.errors import PerfcapError
+from perfcap.face.augment import normalize, to_gray
+from perfcap.face.crop import Crop, crop_matrix, from_crop, warp
+from perfcap.face.pose import POSE_NAMES, Camera, crop_view, head_angles, head_from_view, solve_translation
+from perfcap.face.rig_train import load_rig, sixd_to_mat_np
+from perfcap.face.track import Tracker, _grown
+from perfcap.face.video import iter_frames, video_info
+
+DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
+INNER = np.arange(17, 68)  # landmarks that do not slide with the head's turn (the jaw contour does)
+
+
+@dataclass
+class RigResult:
+    """``frames [N]``, ``weights [N, 53]`` (ICT order, :attr:`names`), ``pose [N, 6]`` (:data:`POSE_NAMES`),
+    ``found [N]``, ``points [N, 68, 2]`` px (NaN where lost), ``score [N]``; lost frames hold the last
+    found values. ``fps`` of the video, ``fps_processing`` of the whole loop (decode included)."""
+
+    names: list[str]
+    frames: np.ndarray
+    weights: np.ndarray
+    pose: np.ndarray
+    found: np.ndarray
+    points: np.ndarray
+    score: np.ndarray
+    fps: float
+    width: int
+    height: int
+    fps_processing: float
+    meta: dict = field(default_factory=dict)
+
+    def to_curves(self, names: str = "arkit") -> Curves:
+        """Curves: the weights (ARKit names, or ICT's with ``names="ict"``), the 6 pose channels and
+        ``found`` (1/0)."""
+        w, n = self.weights, list(self.names)
+        if names == "arkit":
+            from perfcap.speech.controls import to_arkit
+
+            n, w = to_arkit(w, n)
+        elif names != "ict":
+            raise PerfcapError(f"unknown name set {names!r} (arkit, ict)")
+        values = np.concatenate([w, self.pose, self.found[:, None].astype(np.float32)], axis=1)
+        meta = dict(self.meta, first_frame=int(self.frames[0]) if len(self.frames) else 0,
+                    pose_units="yaw/pitch/roll deg (head axes: Y up, +Z out of the face); x/y/z cm, camera "
+                               "frame x right, y down, z forward", found="1 tracked, 0 lost (values held)")
+        return Curves(list(n) + POSE_NAMES + ["found"], values, self.fps, meta)
+
+
+def hold_lost(values: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """``[N, C]`` with each lost row replaced by the last found one (0 before the first)."""
+    out = np.where(found[:, None], values, np.nan)
+    idx = np.where(found, np.arange(len(found)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    held = np.where(idx[:, None] >= 0, out[np.maximum(idx, 0)], 0.0)
+    return held.astype(np.float32)
+
+
+def smooth_rig(weights: np.ndarray, pose: np.ndarray, found: np.ndarray, fps: float,
+               strength: float) -> tuple[np.ndarray, np.ndarray]:
+    """One-euro filter (restarted after each loss) of weights ``[N, 53]`` and pose ``[N, 6]``. ``strength``
+    ``S``: cutoff ``8/S`` Hz at rest; speed coefficients 2/S per (1/s) for weights and 0.02/S per (deg/s or
+    cm/s) for pose, so a blink (a weight crossing 0..1 in 0.1 s) opens the filter fully. 0: off."""
+    if strength <= 0 or len(weights) == 0:
+        return weights, pose
+    mc = 8.0 / strength
+    w = one_euro(weights, fps, mc, 2.0 / strength, 1.0, valid=found)
+    p = one_euro(pose, fps, mc, 0.02 / strength, 1.0, valid=found)
+    return np.clip(w, 0, 1).astype(np.float32), p.astype(np.float32)
+
+
+class RigTracker(Tracker):
+    """The rig network plus tracking state. :meth:`infer` (one crop) returns landmarks and face score like
+    the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
+
+    def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = 0.5):
+        torch.set_num_threads(threads)
+        self.model, self.pkg = load_rig(model_path)
+        self.model_path = str(model_path)
+        self.size = self.model.cfg.size
+        self.smooth, self.min_score, self.bf16 = 0.0, min_score, False
+        self.names = [str(n) for n in self.pkg.get("meta", {}).get("names", [])] or None
+        x = torch.zeros(1, 1, self.size, self.size)
+        with torch.inference_mode():
+            self.net = torch.jit.freeze(torch.jit.trace(self.model.eval(), x))
+            for _ in range(3):
+                self.net(x)
+        self.last: tuple[np.ndarray, np.ndarray, Crop] | None = None
+
+    def infer(self, rgb: np.ndarray, crop: Crop) -> tuple[np.ndarray, float]:
+        m = crop_matrix(crop, self.size)
+        x = torch.from_numpy(normalize(cv2.cvtColor(warp(rgb, m, self.size), cv2.COLOR_RGB2GRAY)))[None, None]
+        with torch.inference_mode():
+            p, logit, wl, rot = self.net(x)
+        q = (p[0].numpy() + 1) * (0.5 * (self.size - 1))
+        self.last = (torch.sigmoid(wl[0]).numpy(), rot[0].numpy(), crop)
+        return from_crop(q, m), 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
+
+    def infer_batch(self, rgb: np.ndarray, crops: list[Crop]) -> tuple[np.ndarray, np.ndarray]:
+        ms = [crop_matrix(c, self.size) for c in crops]
+        g = to_gray(rgb)
+        x = np.stack([normalize(warp(g, m, self.size)) for m in ms])
+        with torch.inference_mode():
+            p, logit, _, _ = self.model(torch.from_numpy(x)[:, None])
+        q = (p.numpy() + 1) / 2 * (self.size - 1)
+        return np.stack([from_crop(q[j], m) for j, m in enumerate(ms)]), torch.sigmoid(logit).numpy()
+
+
+@functools.lru_cache(maxsize=1)
+def _basis():
+    from perfcap.face.fit import landmark_basis
+
+    return landmark_basis(identity=0)
+
+
+def model_landmarks(weights: np.ndarray) -> np.ndarray:
+    """ICT's 68 landmark vertices ``[68, 3]`` cm for weights ``[53]`` (mean identity): the translation
+    solve's model."""
+    b = _basis()
+    return b.neutral + np.tensordot(np.asarray(weights, float), b.expressions, 1)
+
+
+def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, method: str = "cnn",
+              smooth: float = 1.0, camera: Camera | None = None, start: int = 0, stop: int | None = None,
+              threads: int = 1, landmarks=None, progress: bool = False, min_score: float = 0.5) -> RigResult:
+    """Rig controls for frames ``start .. stop-1`` of ``video`` (see the module docstring).
+
+    ``landmarks``: for ``method="fit"``, a :class:`perfcap.face.labels.Labels` of the video (e.g. from
+    ``perfcap face track``) to fit instead of the rig network's own landmarks."""
+    if method not in ("cnn", "fit"):
+        raise PerfcapError(f"unknown rig method {method!r} (cnn, fit)")
+    info = video_info(video)
+    cam = camera or Camera.default(info.width, info.height)
+    tr = RigTracker(model, threads=threads, min_score=min_score)
+    names = tr.names or _basis().names
+    cap = max(16, (stop or info.n_frames or 0) - start)
+    idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
+    pts = np.full((cap, 68, 2), np.nan, np.float32)
+    w_all, pose = np.zeros((cap, len(names)), np.float32), np.zeros((cap, 6), np.float32)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        total = (stop or info.n_frames or 0) - start
+        bar = tqdm(total=max(total, 0) or None, desc="face rig", file=sys.stderr,
+                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    t0 = time.time()
+    n = 0
+    for i, p, sc, _ in tr.track_frames(iter_frames(video, start, stop)):
+        if n == len(idx):
+            idx, score, found, pts, w_all, pose = (_grown(a) for a in (idx, score, found, pts, w_all, pose))
+        idx[n], score[n] = i, sc
+        if p is not None and tr.last is not None:
+            w, rot6, crop = tr.last
+            r = head_from_view(sixd_to_mat_np(rot6.astype(np.float64)), crop_view(cam, crop.cx, crop.cy, crop.angle))
+            t = solve_translation(model_landmarks(w)[INNER], r, p[INNER], cam)
+            found[n], pts[n], w_all[n] = True, p, w
+            pose[n] = np.concatenate([head_angles(r), t])
+        n += 1
+        if bar is not None:
+            bar.update(1)
+    dt = time.time() - t0
+    if bar is not None:
+        bar.close()
+    if not n:
+        raise PerfcapError(f"{video}: no frames in the range {start}..{stop}")
+    idx, score, found, pts, w_all, pose = idx[:n], score[:n], found[:n], pts[:n], w_all[:n], pose[:n]
+    meta = {"method": method, "model": Path(model).name, "video": Path(video).name, "smooth": smooth,
+            "camera": {"f_px": cam.f_px, "cx": cam.cx, "cy": cam.cy}}
+    if method == "fit":
+        from perfcap.face.fit import fit_video
+
+        if landmarks is not None:
+            rows = {int(f): k for k, f in enumerate(landmarks.frames)}
+            sel = [rows.get(int(f)) for f in idx]
+            pts = np.stack([landmarks.points[k] if k is not None else np.full((68, 2), np.nan) for k in sel])
+            found = np.array([k is not None and bool(landmarks.found[k]) for k in sel]) & np.isfinite(pts).all((1, 2))
+            meta["landmarks"] = landmarks.meta.get("model") or "given"
+        fr = fit_video(pts, found, info.width, info.height, info.fps, camera=cam)
+        w_all, pose, found = np.nan_to_num(fr.weights), np.nan_to_num(fr.pose), fr.found.astype(bool)
+        meta["fit_residual_px"] = float(np.nanmean(fr.residual_px[found])) if found.any() else None
+        dt = time.time() - t0
+    w_all, pose = smooth_rig(w_all, pose, found, info.fps, smooth)
+    w_all, pose = hold_lost(w_all, found), hold_lost(pose, found)
+    return RigResult(list(names), idx, w_all, pose, found, pts, score, info.fps, info.width, info.height,
+                     n / max(dt, 1e-9), meta)
+
+
+def rig_image(rgb: np.ndarray, tracker: RigTracker, camera: Camera | None = None,
+              refine: int = 2) -> tuple[np.ndarray, np.ndarray, bool]:
+    """One still image: ``(weights [53], pose [6], found)``; the face is searched for (no previous frame)
+    and the crop re-centred on the network's landmarks ``refine`` times."""
+    from perfcap.face.crop import crop_from_points
+
+    cam = camera or Camera.default(rgb.shape[1], rgb.shape[0])
+    crop, p, sc = tracker.acquire(rgb)
+    if crop is None or sc < tracker.min_score:
+        return np.zeros(tracker.model.cfg.n_controls, np.float32), np.zeros(6, np.float32), False
+    for _ in range(refine):
+        crop = crop_from_points(p)
+        p, sc = tracker.infer(rgb, crop)
+    w, rot6, crop = tracker.last
+    r = head_from_view(sixd_to_mat_np(rot6.astype(np.float64)), crop_view(cam, crop.cx, crop.cy, crop.angle))
+    t = solve_translation(model_landmarks(w)[INNER], r, p[INNER], cam)
+    return w, np.concatenate([head_angles(r), t]).astype(np.float32), bool(sc >= tracker.min_score)
+
+
+
+def write_preview(video: str | os.PathLike, res: RigResult, out: str | os.PathLike) -> Path:
+    """The video beside the ICT head driven by ``res`` (its weights and head rotation; the head kept
+    centred), with a LOST tag on lost frames."""
+    from perfcap.anim.io import atomic_path
+    from perfcap.face.render import HeadMesh, Lighting, Posed, Renderer, vertex_normals
+    from perfcap.face.video import VideoWriter
+    from perfcap.face.pose import head_matrix, to_camera
+
+    mesh = HeadMesh(n_identity=0)
+    side = res.height + (res.height % 2)
+    ren = Renderer(side, side, mesh.triangles)
+    cam = Camera(side * 1.9, (side - 1) / 2, (side - 1) / 2 + side * 0.03, side, side)
+    alb = mesh.albedo((0.62, 0.45, 0.37), (0.12, 0.08, 0.06), (0.55, 0.3, 0.3), (0.2, 0.12, 0.06),
+                      hair_rgb=(0.1, 0.07, 0.05))
+    col = {n: k for k, n in enumerate(res.names)}
+    order = [col[n] for n in mesh.names]
+    row = {int(f): r for r, f in enumerate(res.frames)}
+    light = Lighting()
+    with atomic_path(out, [video]) as tmp:
+        with VideoWriter(tmp, res.fps, res.width + side, res.height) as wr:
+            for i, rgb in iter_frames(video, int(res.frames[0]), int(res.frames[-1]) + 1):
+                r = row[i]
+                v = to_camera(mesh.vertices(res.weights[r, order]), head_matrix(res.pose[r, :3]),
+                              np.array([0.0, 0.0, 62.0])).astype(np.float32)
+                img, _ = ren.draw(Posed(v, vertex_normals(v, mesh.triangles), alb), cam, light)
+                frame = np.zeros((res.height, res.width + side, 3), np.uint8)
+                frame[:, : res.width] = rgb
+                frame[:, res.width:] = img[: res.height]
+                if not res.found[r]:
+                    cv2.putText(frame, "LOST", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 0, 0), 2)
+                cv2.putText(frame, str(i), (8, res.height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+                wr.write(frame)
+    ren.release()
+    return Path(out)

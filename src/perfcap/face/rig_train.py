@@ -1,0 +1,256 @@
+"""Train the image-to-rig network (:class:`perfcap.face.model.RigNet`) on synthetic renders.
+
+Data: folders written by ``perfcap face render`` (:mod:`perfcap.face.synth`): training shards, and one
+validation shard that picks the checkpoint (``best.pt``: lowest validation weight error plus rotation error
+/ 30 deg). Each step crops a batch of renders around their landmarks with random shift, scale and roll,
+changes their appearance as for the tracker (:mod:`perfcap.face.augment`: light, colour, gamma, blur,
+noise, JPEG, low resolution, occluders, shading), and fits
+- the 53 weights: binary cross-entropy on soft targets (its optimum is the mean; L1's is the median, which
+  is 0 for a control that is 0 most of the time: the collapse issue 9 found in speech),
+- the head rotation as the crop shows it (:func:`perfcap.face.pose.crop_view`): L1 on the 6D form,
+- 68 landmarks (L1, crop units; the tracking loop crops the next frame from them),
+- a face score (logistic; negatives are backgrounds: real frames' strips, noise, ramps, plain colours).
+Checkpoints hold tensors and plain data only (``ckpt.pt`` every ``ckpt_every`` steps, resumable).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from perfcap.anim.io import atomic_path, read_npz, write_text_atomic
+from perfcap.errors import PerfcapError, no_such
+from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
+from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
+from perfcap.face.model import RigConfig, RigNet, n_params
+from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
+from perfcap.face.synth import background
+from perfcap.face.train import _lr, export_model, load_net
+from perfcap.modelfile import load_checkpoint, plain
+
+
+@dataclass
+class RigTrainConfig:
+    steps: int = 5000
+    batch: int = 96
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 200
+    neg_frac: float = 0.1
+    w_points: float = 1.0
+    w_weights: float = 1.0
+    w_rotation: float = 1.0
+    w_face: float = 0.05
+    bf16: bool = True
+    seed: int = 0
+    eval_every: int = 500
+    ckpt_every: int = 250
+    threads: int = 2
+    model: RigConfig = field(default_factory=RigConfig)
+
+
+@dataclass
+class Renders:
+    """Render arrays (see :func:`perfcap.face.synth.generate`) concatenated over folders."""
+
+    images: np.ndarray
+    landmarks: np.ndarray
+    weights: np.ndarray
+    pose: np.ndarray
+    camera: np.ndarray
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def load_renders(folders: list[str | os.PathLike]) -> Renders:
+    parts = []
+    for d in folders:
+        p = Path(d) / "renders.npz"
+        if not p.exists():
+            raise no_such(p, hint="a folder written by 'perfcap face render'")
+        parts.append(read_npz(p, "face renders (perfcap face render)"))
+    names = [str(n) for n in parts[0]["names"]]
+    cat = {k: np.concatenate([z[k] for z in parts]) for k in ("images", "landmarks", "weights", "pose", "camera")}
+    return Renders(names=names, **cat)
+
+
+def window_cam(cam_row: np.ndarray, size: int) -> Camera:
+    return Camera(float(cam_row[0]), float(cam_row[1]), float(cam_row[2]), size, size)
+
+
+def rig_sample(r: Renders, i: int, size: int, aug: AugmentConfig | None, rng: np.random.Generator,
+               crop: Crop | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One crop of render ``i``: ``(x [S, S] normalised, points [68, 2] crop units, weights [53],
+    rotation 6D [6] in the crop's view)``. ``aug`` None: the landmarks' own crop, no appearance change."""
+    c = crop if crop is not None else crop_from_points(r.landmarks[i])
+    if aug is not None:
+        c = jitter_crop(c, aug, rng)
+    m = crop_matrix(c, size)
+    patch = warp(r.images[i], m, size)
+    g = photometric(patch, aug, rng) if aug is not None else to_gray(patch)
+    pts = (to_crop(r.landmarks[i], m) / (size - 1) * 2 - 1).astype(np.float32)
+    view = crop_view(window_cam(r.camera[i], r.images.shape[1]), c.cx, c.cy, c.angle)
+    rv = head_in_view(head_matrix(r.pose[i, :3]), view)
+    return normalize(g), pts, r.weights[i], np.concatenate([rv[:, 0], rv[:, 1]]).astype(np.float32)
+
+
+def negative_sample(size: int, aug: AugmentConfig, rng: np.random.Generator, frames) -> np.ndarray:
+    kind = str(rng.choice(["real", "plain", "noise", "ramp"], p=[0.5, 0.1, 0.25, 0.15] if frames else None))
+    bg = background(kind if frames or kind != "real" else "noise", size, rng, frames)
+    return normalize(photometric(bg, aug, rng))
+
+
+def sixd_to_mat_np(d: np.ndarray) -> np.ndarray:
+    """``[..., 6]`` -> ``[..., 3, 3]`` by Gram-Schmidt (columns)."""
+    a, b = d[..., :3], d[..., 3:]
+    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - (x * b).sum(-1, keepdims=True) * x
+    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.stack([x, y, np.cross(x, y)], axis=-1)
+
+
+@torch.no_grad()
+def validate(model: RigNet, r: Renders, bf16: bool = False) -> dict:
+    """Weights MAE, head rotation error (deg, in the camera frame) and landmark error (crop units) on
+    renders ``r``, each cropped around its true landmarks (the network's accuracy given a good crop)."""
+    model.eval()
+    s = model.cfg.size
+    rng = np.random.default_rng(0)
+    maes, rots, pts_err = [], [], []
+    for i0 in range(0, len(r), 128):
+        ids = range(i0, min(len(r), i0 + 128))
+        batch = [rig_sample(r, i, s, None, rng) for i in ids]
+        x = torch.from_numpy(np.stack([b[0] for b in batch]))[:, None]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            p, _, wl, rot = model(x)
+        w = torch.sigmoid(wl.float()).numpy()
+        maes.append(np.abs(w - np.stack([b[2] for b in batch])).mean(1))
+        rp, rt = sixd_to_mat_np(rot.float().numpy().astype(np.float64)), sixd_to_mat_np(np.stack([b[3] for b in batch]).astype(np.float64))
+        tr = np.einsum("nij,nij->n", rp, rt)
+        rots.append(np.rad2deg(np.arccos(np.clip((tr - 1) / 2, -1, 1))))
+        pts_err.append(np.abs(p.float().numpy() - np.stack([b[1] for b in batch])).mean((1, 2)))
+    model.train()
+    mae, rot = np.concatenate(maes), np.concatenate(rots)
+    return {"weights_mae": float(mae.mean()), "rotation_deg": float(rot.mean()),
+            "rotation_deg_p90": float(np.percentile(rot, 90)), "points_l1": float(np.concatenate(pts_err).mean())}
+
+
+def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: RigTrainConfig,
+              resume: bool = True, progress: bool = True, real_backgrounds: bool = True) -> dict:
+    """Train; returns a summary dict (also written to ``out_dir/summary.json``)."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tr, va = load_renders(train_dirs), load_renders([val_dir])
+    if len(tr) == 0:
+        raise PerfcapError("no training renders")
+    frames = []
+    if real_backgrounds:
+        from perfcap.face.synth import franck_backgrounds
+
+        frames = franck_backgrounds()
+    model = RigNet(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    step, best, history, t_spent = 0, float("inf"), [], 0.0
+    ck = out / "ckpt.pt"
+    if resume and ck.exists():
+        st = load_checkpoint(ck, "a perfcap face rig training checkpoint")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        step, best, history, t_spent = st["step"], st["best"], st["history"], st.get("time_s", 0.0)
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        print(f"resumed from {ck} at step {step}", file=sys.stderr)
+    aug = AugmentConfig()
+    s = cfg.model.size
+    meta = {"train": [str(d) for d in train_dirs], "val": str(val_dir), "train_renders": len(tr),
+            "val_renders": len(va), "names": tr.names}
+
+    def save(path: Path) -> None:
+        st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
+              "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg),
+              "model_config": cfg.model.to_dict(), "meta": meta, "time_s": t_spent}
+        with atomic_path(path) as tmp:
+            torch.save(plain(st), tmp)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc="face rig train", file=sys.stderr,
+                   mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+    model.train()
+    n_neg = int(round(cfg.batch * cfg.neg_frac))
+    ema: dict[str, float] = {}
+    while step < cfg.steps:
+        t0 = time.time()
+        ids = rng.integers(0, len(tr), cfg.batch - n_neg)
+        batch = [rig_sample(tr, int(i), s, aug, rng) for i in ids]
+        negs = [negative_sample(s, aug, rng, frames) for _ in range(n_neg)]
+        x = torch.from_numpy(np.stack(negs + [b[0] for b in batch]))[:, None]
+        y_pts = torch.from_numpy(np.stack([b[1] for b in batch]))
+        y_w = torch.from_numpy(np.stack([b[2] for b in batch]))
+        y_rot = torch.from_numpy(np.stack([b[3] for b in batch]))
+        is_face = torch.ones(cfg.batch)
+        is_face[:n_neg] = 0
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            p, logit, wl, rot = model(x)
+        p, logit, wl, rot = p.float()[n_neg:], logit.float(), wl.float()[n_neg:], rot.float()[n_neg:]
+        losses = {"points": (p - y_pts).abs().mean(),
+                  "weights": F.binary_cross_entropy_with_logits(wl, y_w),
+                  "rotation": (rot - y_rot).abs().mean(),
+                  "face": F.binary_cross_entropy_with_logits(logit, is_face)}
+        loss = (cfg.w_points * losses["points"] + cfg.w_weights * losses["weights"]
+                + cfg.w_rotation * losses["rotation"] + cfg.w_face * losses["face"])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        step += 1
+        t_spent += time.time() - t0
+        for k, v in losses.items():
+            ema[k] = float(v.detach()) if k not in ema else 0.98 * ema[k] + 0.02 * float(v.detach())
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix({k: f"{v:.4f}" for k, v in ema.items()}, refresh=False)
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            v = validate(model, va)
+            history.append({"step": step, **v, "train": dict(ema), "time_s": round(t_spent, 1)})
+            print(f"step {step} val weights MAE {v['weights_mae']:.4f} rotation {v['rotation_deg']:.2f} deg "
+                  f"points {v['points_l1']:.4f} time {t_spent:.0f}s", file=sys.stderr, flush=True)
+            score = v["weights_mae"] + v["rotation_deg"] / 30
+            if score < best:
+                best = score
+                save(out / "best.pt")
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            save(ck)
+    if bar is not None:
+        bar.close()
+    summary = {"steps": step, "best_val_score": best, "train_time_s": round(t_spent, 1), "history": history,
+               "params": n_params(model), "config": asdict(cfg), "meta": meta}
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
+    return summary
+
+
+def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
+    """The shipped form of a checkpoint: weights (fp16 when ``half``), config, control names, history."""
+    return export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
+
+
+def load_rig(path: str | os.PathLike) -> tuple[RigNet, dict]:
+    """A shipped rig model or a training checkpoint -> ``(model in eval mode, float32), package``."""
+    return load_net(path, RigNet, RigConfig, "a perfcap face rig model")
