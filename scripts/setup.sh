@@ -4,7 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(ffmpeg espeak-ng libespeak-ng1 flite sox)
+# libegl1 + libegl-mesa0 + libgl1-mesa-dri: OpenGL on the CPU (llvmpipe) for the face renderer
+APT_PACKAGES=(ffmpeg espeak-ng libespeak-ng1 flite sox libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -153,9 +153,11 @@ def _rig(a: argparse.Namespace) -> int:
     from perfcap.anim.curves import write
     from perfcap.face.rig import rig_video, write_preview
 
+    from perfcap.speech.export import SUFFIX_FORMATS, write_head
+
     require_file(a.video)
     require_file(a.model)
-    check_suffix(a.output, (".json", ".csv", ".tsv"))
+    check_suffix(a.output, tuple(SUFFIX_FORMATS))
     if a.preview:
         check_suffix(a.preview, OVERLAY_SUFFIXES)
     lab = None
@@ -168,7 +170,11 @@ def _rig(a: argparse.Namespace) -> int:
         lab = load_labels(a.landmarks)
     res = rig_video(a.video, a.model, method=a.method, smooth=a.smooth, start=a.start, stop=_stop(a),
                     threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score)
-    write(res.to_curves(a.names), a.output, inputs=[a.video, a.model])
+    fmt = SUFFIX_FORMATS[next(x for x in SUFFIX_FORMATS if a.output.lower().endswith(x))]
+    if fmt in ("gltf", "usd", "fbx"):  # the ICT head, its 53 shapes animated (the pose stays in the curves)
+        write_head(res.to_curves("ict"), a.output, fmt, inputs=[a.video, a.model])
+    else:
+        write(res.to_curves(a.names), a.output, inputs=[a.video, a.model])
     n, nf = len(res.frames), int(res.found.sum())
     print(f"rigged {n} frames ({nf} found, {n - nf} lost; method {a.method}) at {res.fps_processing:.0f} "
           f"frames/s -> {a.output}")
@@ -186,13 +192,22 @@ def _train_rig(a: argparse.Namespace) -> int:
 
     if a.export:
         check_suffix(a.export, (".pt",))
+    real = None
+    if a.real_video:
+        from perfcap.face.labels import load_labels
+        from perfcap.face.rig_train import real_frames
+
+        require_file(a.real_video)
+        require_path(a.real_labels)
+        real = real_frames(a.real_video, load_labels(a.real_labels))
     cfg = RigTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
-                         threads=a.threads, eval_every=a.eval_every, model=RigConfig(size=a.size))
-    s = train_rig(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet)
+                         threads=a.threads, eval_every=a.eval_every, model=RigConfig(size=a.size),
+                         real_frac=a.real_frac if real is not None else 0.0)
+    s = train_rig(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, real=real)
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
-        export_rig(src, a.export)
+        export_rig(src, a.export, val_dir=a.val)
         print(f"exported {src} -> {a.export}")
     print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
     return 0
@@ -299,7 +314,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     q = fs.add_parser("rig", help="rig controls (53 blend shape weights, ARKit names) and head pose per frame")
     q.add_argument("video", help="the video to read")
-    add_output(q, "curves: .json, .csv or .tsv (the speech stage's formats)", required=True)
+    add_output(q, "curves: .json, .csv or .tsv (the speech stage's formats: weights, head pose, found); or the "
+                  "ICT head with its 53 shapes animated: .glb, .gltf, .usda, .usdc, .fbx", required=True)
     q.add_argument("--method", default="cnn", choices=["cnn", "fit"],
                    help="cnn: the image-to-rig network; fit: landmarks fitted by least squares")
     q.add_argument("--model", default=str(DEFAULT_RIG), help="rig model (default: the shipped models/face/rig.pt)")
@@ -317,6 +333,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = fs.add_parser("train-rig", help="train the image-to-rig CNN on renders (perfcap face render)")
     q.add_argument("renders", nargs="+", help="training folders written by perfcap face render")
     q.add_argument("--val", required=True, help="validation folder (picks the checkpoint)")
+    q.add_argument("--real-video", help="a real actor's video: part of each batch, supervised on its landmarks")
+    q.add_argument("--real-labels", default=str(DEFAULT_LABELS),
+                   help="that video's landmarks (default: the shipped franck labels)")
+    q.add_argument("--real-frac", type=float, default=0.2, help="share of each batch from --real-video")
     add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default="runs/face_rig", metavar="FOLDER")
     q.add_argument("--steps", type=int, default=5000, help="training steps")
     q.add_argument("--batch", type=int, default=96, help="crops per step")

@@ -83,8 +83,9 @@ def compare(names: list[str], values: np.ndarray, found: np.ndarray, ref_names: 
 
 
 def evaluate_video(video: str | os.PathLike, ref_stem: str, model, method: str = "cnn", landmarks=None,
-                   threads: int = 1) -> dict:
-    """Rig a whole video the CLI's way and compare it with the shipped MediaPipe reading ``ref_stem``."""
+                   threads: int = 1, test_split: bool = False) -> dict:
+    """Rig a whole video the CLI's way and compare it with the shipped MediaPipe reading ``ref_stem``;
+    ``test_split``: also over the video's last 10 % alone (for the actor whose frames trained the model)."""
     from perfcap.face.reference import shipped, to_ict_names
     from perfcap.face.rig import rig_video
 
@@ -96,6 +97,14 @@ def evaluate_video(video: str | os.PathLike, ref_stem: str, model, method: str =
     ref_found = (sel >= 0) & np.where(sel >= 0, ref.found[np.maximum(sel, 0)], False)
     out = compare(res.names, res.weights, res.found, rn, rv[np.maximum(sel, 0)], ref_found)
     out["fps_processing"] = res.fps_processing
+    if test_split:
+        from perfcap.face.train import time_split
+
+        a, b = time_split(len(res.frames))["test"]
+        t = slice(a, b)
+        out["test_split"] = compare(res.names, res.weights[t], res.found[t], rn, rv[np.maximum(sel, 0)][t],
+                                    ref_found[t])
+        out["test_split"]["frames_range"] = [int(res.frames[a]), int(res.frames[b - 1]) + 1]
     return out
 
 
@@ -185,12 +194,17 @@ def evaluate_rig(model, render_dir: str | os.PathLike | None = None, methods=("c
     rep["video"] = {}
     for name, (path, stem) in vids.items():
         for m in methods:
-            rep["video"][f"{name} {m}"] = evaluate_video(path, stem, model, m)
+            r = evaluate_video(path, stem, model, m, test_split=name == "franck")
+            rep["video"][f"{name} {m}"] = r
+            if "test_split" in r:
+                rep["video"][f"{name} {m}, test split (last 10 %)"] = r.pop("test_split")
         if name == "franck" and tracker_model is not None and "fit" in methods:
             from perfcap.face.track import Tracker
 
             lab = Tracker(tracker_model).track_video(path).labels()
-            rep["video"]["franck fit (franck tracker landmarks)"] = evaluate_video(path, stem, model, "fit", landmarks=lab)
+            r = evaluate_video(path, stem, model, "fit", landmarks=lab, test_split=True)
+            rep["video"]["franck fit, franck tracker's landmarks"] = r
+            rep["video"]["franck fit, franck tracker's landmarks, test split"] = r.pop("test_split")
     if photos:
         rep["photos"] = {m: evaluate_photos(model, m) for m in methods}
     return rep

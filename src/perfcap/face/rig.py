@@ -37,7 +37,7 @@ from perfcap.errors import PerfcapError
 from perfcap.face.augment import normalize, to_gray
 from perfcap.face.crop import Crop, crop_matrix, from_crop, warp
 from perfcap.face.pose import POSE_NAMES, Camera, crop_view, head_angles, head_from_view, solve_translation
-from perfcap.face.rig_train import load_rig, sixd_to_mat_np
+from perfcap.face.rig_train import dead_zone, load_rig, sixd_to_mat_np
 from perfcap.face.track import Tracker, _grown
 from perfcap.face.video import iter_frames, video_info
 
@@ -113,7 +113,10 @@ class RigTracker(Tracker):
         self.model_path = str(model_path)
         self.size = self.model.cfg.size
         self.smooth, self.min_score, self.bf16 = 0.0, min_score, False
-        self.names = [str(n) for n in self.pkg.get("meta", {}).get("names", [])] or None
+        meta = self.pkg.get("meta", {})
+        self.names = [str(n) for n in meta.get("names", [])] or None
+        dz = meta.get("dead_zone")
+        self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == self.model.cfg.n_controls else None
         x = torch.zeros(1, 1, self.size, self.size)
         with torch.inference_mode():
             self.net = torch.jit.freeze(torch.jit.trace(self.model.eval(), x))
@@ -127,7 +130,8 @@ class RigTracker(Tracker):
         with torch.inference_mode():
             p, logit, wl, rot = self.net(x)
         q = (p[0].numpy() + 1) * (0.5 * (self.size - 1))
-        self.last = (torch.sigmoid(wl[0]).numpy(), rot[0].numpy(), crop)
+        w = torch.sigmoid(wl[0]).numpy()
+        self.last = (w if self.floor is None else dead_zone(w, self.floor), rot[0].numpy(), crop)
         return from_crop(q, m), 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
 
     def infer_batch(self, rgb: np.ndarray, crops: list[Crop]) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,8 @@ noise, JPEG, low resolution, occluders, shading), and fits
   is 0 for a control that is 0 most of the time: the collapse issue 9 found in speech),
 - the head rotation as the crop shows it (:func:`perfcap.face.pose.crop_view`): L1 on the 6D form,
 - 68 landmarks (L1, crop units; the tracking loop crops the next frame from them),
-- a face score (logistic; negatives are backgrounds: real frames' strips, noise, ramps, plain colours).
+- a face score (logistic; negatives are backgrounds (real frames' strips, noise, ramps, plain colours) and
+  parts of faces: a crop zoomed in on an eye or pushed off the face).
 Checkpoints hold tensors and plain data only (``ckpt.pt`` every ``ckpt_every`` steps, resumable).
 """
 
@@ -44,11 +45,14 @@ class RigTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup: int = 200
-    neg_frac: float = 0.1
+    neg_frac: float = 0.15
     w_points: float = 1.0
-    w_weights: float = 1.0
+    # x10: at 1 the landmarks and rotation (large, early errors) drove the shared features and the weights
+    # stayed near their mean (val MAE 0.118 at step 1000, worse than a constant)
+    w_weights: float = 10.0
     w_rotation: float = 1.0
     w_face: float = 0.05
+    real_frac: float = 0.0  # share of each batch from a real actor's video (landmark loss only), if given
     bf16: bool = True
     seed: int = 0
     eval_every: int = 500
@@ -104,7 +108,39 @@ def rig_sample(r: Renders, i: int, size: int, aug: AugmentConfig | None, rng: np
     return normalize(g), pts, r.weights[i], np.concatenate([rv[:, 0], rv[:, 1]]).astype(np.float32)
 
 
-def negative_sample(size: int, aug: AugmentConfig, rng: np.random.Generator, frames) -> np.ndarray:
+def real_sample(rgb: np.ndarray, pts: np.ndarray, size: int, aug: AugmentConfig,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A crop of a real labelled frame: ``(x [S, S], points [68, 2] crop units)``."""
+    m = crop_matrix(jitter_crop(crop_from_points(pts), aug, rng), size)
+    return normalize(photometric(warp(rgb, m, size), aug, rng)), (to_crop(pts, m) / (size - 1) * 2 - 1).astype(np.float32)
+
+
+def part_crop(pts: np.ndarray, rng: np.random.Generator) -> Crop:
+    """A crop that holds a part of the face, not a face: zoomed in on one landmark (an eye, the mouth: at
+    the wrong scale they look like a face to a network that has only seen faces and backgrounds), or the
+    face's own crop pushed most of its width off it."""
+    c = crop_from_points(pts)
+    if rng.random() < 0.6:
+        q = pts[rng.integers(len(pts))]
+        return Crop(float(q[0]), float(q[1]), c.size * rng.uniform(0.2, 0.5), c.angle + rng.uniform(-0.4, 0.4))
+    a = rng.uniform(0, 2 * np.pi)
+    d = rng.uniform(0.6, 1.0) * c.size
+    return Crop(c.cx + d * np.cos(a), c.cy + d * np.sin(a), c.size * rng.uniform(0.7, 1.4), c.angle)
+
+
+def negative_sample(size: int, aug: AugmentConfig, rng: np.random.Generator, frames, renders: Renders,
+                    real=None) -> np.ndarray:
+    """A crop with no whole face in it: a background (real strip, plain, noise, ramp) or a part of a
+    render's (or the real actor's) face (:func:`part_crop`)."""
+    u = rng.random()
+    if u < 0.5:
+        if real is not None and rng.random() < 0.5:
+            j = rng.integers(len(real[0]))
+            img, pts = real[0][j], real[1][j]
+        else:
+            j = rng.integers(len(renders))
+            img, pts = renders.images[j], renders.landmarks[j]
+        return normalize(photometric(warp(img, crop_matrix(part_crop(pts, rng), size), size), aug, rng))
     kind = str(rng.choice(["real", "plain", "noise", "ramp"], p=[0.5, 0.1, 0.25, 0.15] if frames else None))
     bg = background(kind if frames or kind != "real" else "noise", size, rng, frames)
     return normalize(photometric(bg, aug, rng))
@@ -145,9 +181,29 @@ def validate(model: RigNet, r: Renders, bf16: bool = False) -> dict:
             "rotation_deg_p90": float(np.percentile(rot, 90)), "points_l1": float(np.concatenate(pts_err).mean())}
 
 
+def real_frames(video: str | os.PathLike, labels, every: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """A real actor's training frames (the first 80 % of the video, as the tracker's split; every
+    ``every``-th) and their labelled landmarks: ``(images [N, H, W, 3], points [N, 68, 2] px)``."""
+    from perfcap.face.train import time_split
+    from perfcap.face.video import read_frames, video_info
+
+    lab = labels.valid()
+    a, b = time_split(video_info(video).n_frames or int(lab.frames.max()) + 1)["train"]
+    keep = (lab.frames >= a) & (lab.frames < b) & (lab.frames % every == 0)
+    lab = lab.subset(keep)
+    idx, imgs = read_frames(video, lab.frames)
+    return imgs, lab.points
+
+
 def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: RigTrainConfig,
-              resume: bool = True, progress: bool = True, real_backgrounds: bool = True) -> dict:
-    """Train; returns a summary dict (also written to ``out_dir/summary.json``)."""
+              resume: bool = True, progress: bool = True, real_backgrounds: bool = True,
+              real: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Train; returns a summary dict (also written to ``out_dir/summary.json``).
+
+    ``real``: ``(images, points)`` of a real actor (:func:`real_frames`); ``cfg.real_frac`` of each batch
+    are crops of them, supervised on their landmarks 17-67 only (the jaw contour is defined differently by
+    the teacher and by ICT's vertices): the network's features learn real skin, hair and light, which
+    renders only approximate."""
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,13 +249,16 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
                    mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
     model.train()
     n_neg = int(round(cfg.batch * cfg.neg_frac))
+    n_real = int(round(cfg.batch * cfg.real_frac)) if real is not None else 0
     ema: dict[str, float] = {}
     while step < cfg.steps:
         t0 = time.time()
-        ids = rng.integers(0, len(tr), cfg.batch - n_neg)
+        ids = rng.integers(0, len(tr), cfg.batch - n_neg - n_real)
         batch = [rig_sample(tr, int(i), s, aug, rng) for i in ids]
-        negs = [negative_sample(s, aug, rng, frames) for _ in range(n_neg)]
-        x = torch.from_numpy(np.stack(negs + [b[0] for b in batch]))[:, None]
+        negs = [negative_sample(s, aug, rng, frames, tr, real) for _ in range(n_neg)]
+        reals = [real_sample(real[0][j], real[1][j], s, aug, rng) for j in rng.integers(0, len(real[0]), n_real)] \
+            if n_real else []
+        x = torch.from_numpy(np.stack(negs + [b[0] for b in reals] + [b[0] for b in batch]))[:, None]
         y_pts = torch.from_numpy(np.stack([b[1] for b in batch]))
         y_w = torch.from_numpy(np.stack([b[2] for b in batch]))
         y_rot = torch.from_numpy(np.stack([b[3] for b in batch]))
@@ -209,12 +268,17 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
             g["lr"] = _lr(step, cfg)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             p, logit, wl, rot = model(x)
-        p, logit, wl, rot = p.float()[n_neg:], logit.float(), wl.float()[n_neg:], rot.float()[n_neg:]
+        k0 = n_neg + n_real
+        p_real = p.float()[n_neg:k0]
+        p, logit, wl, rot = p.float()[k0:], logit.float(), wl.float()[k0:], rot.float()[k0:]
         losses = {"points": (p - y_pts).abs().mean(),
                   "weights": F.binary_cross_entropy_with_logits(wl, y_w),
                   "rotation": (rot - y_rot).abs().mean(),
                   "face": F.binary_cross_entropy_with_logits(logit, is_face)}
-        loss = (cfg.w_points * losses["points"] + cfg.w_weights * losses["weights"]
+        if n_real:
+            y_real = torch.from_numpy(np.stack([b[1] for b in reals]))
+            losses["real_points"] = (p_real[:, 17:] - y_real[:, 17:]).abs().mean()
+        loss = (cfg.w_points * (losses["points"] + losses.get("real_points", 0.0)) + cfg.w_weights * losses["weights"]
                 + cfg.w_rotation * losses["rotation"] + cfg.w_face * losses["face"])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -246,9 +310,45 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
     return summary
 
 
-def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
-    """The shipped form of a checkpoint: weights (fp16 when ``half``), config, control names, history."""
-    return export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
+DEAD_ZONES = np.linspace(0.0, 0.3, 31)
+
+
+def dead_zone(w: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Weights ``[..., C]`` with each control's floor ``a [C]`` removed: ``clip((w - a) / (1 - a), 0, 1)``.
+    A network trained for the mean leaves a small positive reading on controls it cannot rule out; the
+    floor takes it away so an idle face reads 0."""
+    return np.clip((w - a) / (1 - a), 0.0, 1.0).astype(np.float32)
+
+
+@torch.no_grad()
+def calibrate(model: RigNet, r: Renders) -> np.ndarray:
+    """The per-control floor ``[C]`` (from :data:`DEAD_ZONES`) that minimises the mean absolute error on
+    renders ``r`` (the validation renders, cropped from their true landmarks)."""
+    model.eval()
+    rng = np.random.default_rng(0)
+    ws = []
+    for i0 in range(0, len(r), 128):
+        batch = [rig_sample(r, i, model.cfg.size, None, rng) for i in range(i0, min(len(r), i0 + 128))]
+        _, _, wl, _ = model(torch.from_numpy(np.stack([b[0] for b in batch]))[:, None])
+        ws.append(torch.sigmoid(wl.float()).numpy())
+    w, t = np.concatenate(ws), r.weights[: len(r)]
+    err = np.stack([np.abs(dead_zone(w, np.full(w.shape[1], a)) - t).mean(0) for a in DEAD_ZONES])
+    return DEAD_ZONES[err.argmin(0)].astype(np.float32)
+
+
+def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True,
+               val_dir: str | os.PathLike | None = None) -> Path:
+    """The shipped form of a checkpoint: weights (fp16 when ``half``), config, control names, history, and
+    the per-control floors (:func:`calibrate`) measured on the validation renders ``val_dir``."""
+    export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
+    if val_dir is None:
+        return Path(out)
+    model, pkg = load_rig(out)  # calibrated as shipped: with the fp16 weights
+    pkg["meta"]["dead_zone"] = calibrate(model, load_renders([val_dir])).tolist()
+    pkg["meta"]["dead_zone_from"] = str(val_dir)
+    with atomic_path(out) as tmp:
+        torch.save(plain(pkg), tmp)
+    return Path(out)
 
 
 def load_rig(path: str | os.PathLike) -> tuple[RigNet, dict]:
