@@ -7,8 +7,9 @@ searched for, then re-cropped on the network's own landmarks); a figure with cro
 is an extra, labelled ``oracle crop``.
 
 On real video the figure is Pearson r per control between perfcap's curve and MediaPipe's, over the frames both
-found, and blink events matched (a blink: a run of frames with ``eyeBlink`` > 0.5; two match when they
-overlap after widening each by ``BLINK_SLACK`` frames). Photos: the smile control (mean of the two sides)
+found, and blink events matched (a blink: a run of frames where ``eyeBlink`` is above half its own 99.5th
+percentile, :func:`blink_threshold`, the same rule for both systems; two match when they overlap after
+widening each by ``BLINK_SLACK`` frames). Photos: the smile control (mean of the two sides)
 must tell each person's smiling photo from the neutral one (AUC over all 120 photos, MediaPipe's own beside).
 """
 
@@ -39,8 +40,17 @@ def pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def events(x: np.ndarray, threshold: float = 0.5) -> list[tuple[int, int]]:
-    """Runs ``[start, stop)`` of frames where ``x [N]`` exceeds ``threshold``."""
+def blink_threshold(x: np.ndarray, floor: float = 0.05) -> float:
+    """Where a blink curve ``x [N]`` counts as shut: half its own 99.5th percentile (at least ``floor``). The
+    same rule for both systems: how high a reading goes on a shut eye is each system's own scale (the rig
+    network's peaks at 0.2-0.6 on real faces where MediaPipe's reach 0.9), its timing is what must agree."""
+    return max(floor, 0.5 * float(np.nanpercentile(x, 99.5))) if np.isfinite(x).any() else 1.0
+
+
+def events(x: np.ndarray, threshold: float | None = 0.5) -> list[tuple[int, int]]:
+    """Runs ``[start, stop)`` of frames where ``x [N]`` exceeds ``threshold`` (``None``: :func:`blink_threshold`)."""
+    if threshold is None:
+        threshold = blink_threshold(x)
     on = np.concatenate([[False], np.nan_to_num(x) > threshold, [False]])
     d = np.flatnonzero(np.diff(on.astype(int)))
     return list(zip(d[::2], d[1::2]))
@@ -76,7 +86,7 @@ def compare(names: list[str], values: np.ndarray, found: np.ndarray, ref_names: 
     for side in ("L", "R"):
         a = np.where(both, values[:, names.index(f"eyeBlink_{side}")], 0)
         b = np.where(both, ref_values[:, ref_names.index(f"eyeBlink_{side}")], 0)
-        blinks[side] = match_events(events(a), events(b))
+        blinks[side] = match_events(events(a, None), events(b, None))
     finite = [v for v in per.values() if np.isfinite(v)]
     return {"frames": int(len(found)), "found": int(found.sum()), "both_found": int(both.sum()), "key_r": key,
             "mean_r": float(np.mean(finite)) if finite else float("nan"), "per_control_r": per, "blinks": blinks}
@@ -173,7 +183,7 @@ def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = N
         rot.append(float(rotation_error_deg(pose[:3], r.pose[i, :3])))
     err_a, rot_a, f = np.array(err), np.array(rot), np.array(found)
     oracle = validate(tr.model, type(r)(r.images[:n], r.landmarks[:n], r.weights[:n], r.pose[:n], r.camera[:n],
-                                        r.names))
+                                        r.names), floor=tr.floor)
     return {"renders": n, "found": int(f.sum()), "weights_mae": float(err_a[f].mean()) if f.any() else float("nan"),
             "per_control_mae": dict(zip(r.names, err_a[f].mean(0).tolist())) if f.any() else {},
             "rotation_deg": float(rot_a[f].mean()) if f.any() else float("nan"),

@@ -156,9 +156,10 @@ def sixd_to_mat_np(d: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def validate(model: RigNet, r: Renders, bf16: bool = False) -> dict:
-    """Weights MAE, head rotation error (deg, in the camera frame) and landmark error (crop units) on
-    renders ``r``, each cropped around its true landmarks (the network's accuracy given a good crop)."""
+def validate(model: RigNet, r: Renders, bf16: bool = False, floor: np.ndarray | None = None) -> dict:
+    """Weights MAE, head rotation error (deg, in the view of the crop) and landmark error (crop units) on
+    renders ``r``, each cropped around its true landmarks (the network's accuracy given a good crop);
+    ``floor``: the shipped per-control floors (:func:`dead_zone`) applied first."""
     model.eval()
     s = model.cfg.size
     rng = np.random.default_rng(0)
@@ -170,6 +171,8 @@ def validate(model: RigNet, r: Renders, bf16: bool = False) -> dict:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             p, _, wl, rot = model(x)
         w = torch.sigmoid(wl.float()).numpy()
+        if floor is not None:
+            w = dead_zone(w, floor)
         maes.append(np.abs(w - np.stack([b[2] for b in batch])).mean(1))
         rp, rt = sixd_to_mat_np(rot.float().numpy().astype(np.float64)), sixd_to_mat_np(np.stack([b[3] for b in batch]).astype(np.float64))
         tr = np.einsum("nij,nij->n", rp, rt)

@@ -1,0 +1,149 @@
+"""Image to rig controls (issue 10): the shipped rig network and the fitting path on real video, photos and
+held-out renders, the CLI's outputs and its errors."""
+
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from perfcap.anim.curves import read
+from perfcap.config import REPO_ROOT, shared_path
+from perfcap.face.evaluate_rig import events, match_events, pearson
+from perfcap.face.rig import DEFAULT_RIG, hold_lost
+
+STRETCH = (4320, 4560)  # 10 s of franck talking and smiling, from the test split (frames no training saw)
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "perfcap", "face", *map(str, args)], capture_output=True, text=True)
+
+
+def lip_gap(labels, frames):
+    """Inner-lip opening (62-66) over the eye-corner distance, from franck's shipped labels."""
+    p = labels.points[frames]
+    return np.linalg.norm(p[:, 66] - p[:, 62], axis=1) / np.linalg.norm(p[:, 45] - p[:, 36], axis=1)
+
+
+@pytest.fixture(scope="module")
+def rig_json(tmp_path_factory, franck):
+    out = tmp_path_factory.mktemp("rig") / "rig.json"
+    r = cli("rig", franck, "-o", out, "--start", STRETCH[0], "--max-frames", STRETCH[1] - STRETCH[0], "--quiet",
+            "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    return read(out), r.stdout
+
+
+def test_rig_cnn_on_real_video_follows_the_mouth_and_the_reference(rig_json, labels):
+    c, stdout = rig_json
+    assert "rigged 240 frames" in stdout
+    assert "jawOpen" in c.names and "mouthSmileLeft" in c.names and "browInnerUp" in c.names
+    assert c.names[-7:] == ["headYaw", "headPitch", "headRoll", "headX", "headY", "headZ", "found"]
+    assert len(c.names) == 51 + 7 and c.fps == 24.0 and len(c.values) == 240
+    assert c["found"].mean() > 0.95
+    w = c.values[:, :51]
+    assert w.min() >= 0 and w.max() <= 1
+    frames = np.arange(*STRETCH)
+    assert pearson(c["jawOpen"], lip_gap(labels, frames)) > 0.6
+    from perfcap.face.reference import shipped
+
+    ref = shipped("franck_mediapipe")
+    ref_jaw = ref.scores[frames, ref.names.index("jawOpen")].astype(float)
+    assert pearson(c["jawOpen"], ref_jaw) > 0.6
+    # the head of a webcam talker: turned a little, at arm's length
+    assert np.abs(c["headYaw"]).max() < 45 and 20 < np.median(c["headZ"]) < 150
+
+
+def test_rig_fit_path_and_formats(tmp_path, franck, labels):
+    out = tmp_path / "fit.csv"
+    r = cli("rig", franck, "-o", out, "--method", "fit", "--names", "ict", "--start", STRETCH[0], "--max-frames",
+            120, "--quiet", "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    c = read(out)
+    assert "mouthSmile_L" in c.names and "cheekPuff_R" in c.names and len(c.values) == 120
+    assert pearson(c["jawOpen"], lip_gap(labels, np.arange(STRETCH[0], STRETCH[0] + 120))) > 0.6
+    # landmarks from the per-actor tracker, fitted
+    lab = tmp_path / "lm.csv"
+    assert cli("track", franck, "-o", lab, "--start", STRETCH[0], "--max-frames", 120, "--quiet").returncode == 0
+    out2 = tmp_path / "fit2.json"
+    r = cli("rig", franck, "-o", out2, "--method", "fit", "--landmarks", lab, "--start", STRETCH[0],
+            "--max-frames", 120, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert pearson(read(out2)["jawOpen"], lip_gap(labels, np.arange(STRETCH[0], STRETCH[0] + 120))) > 0.7
+
+
+def test_rig_preview_shows_video_beside_the_head(tmp_path, franck):
+    from perfcap.face.video import read_frames, video_info
+
+    out, prev = tmp_path / "r.json", tmp_path / "side.mp4"
+    r = cli("rig", franck, "-o", out, "--max-frames", 12, "--preview", prev, "--quiet")
+    assert r.returncode == 0, r.stderr
+    info = video_info(prev)
+    assert (info.width, info.height, info.n_frames) == (360 + 288, 288, 12)
+    _, im = read_frames(prev, [6])
+    head = im[0][:, 360:].astype(float)
+    assert head[100:200, 100:200].mean() > 60  # the head is drawn in the right half...
+    assert head[:, :20].mean() < 20  # ...on black
+
+
+def test_rig_marks_lost_frames_and_refuses_bad_input(tmp_path, noise_video):
+    out = tmp_path / "n.json"
+    r = cli("rig", noise_video, "-o", out, "--quiet")
+    assert r.returncode == 2 and "no face found" in r.stderr and "Traceback" not in r.stderr
+    c = read(out)
+    assert (c["found"] == 0).all() and np.isfinite(c.values).all()
+    r = cli("rig", tmp_path / "missing.mp4", "-o", out)
+    assert r.returncode == 2 and "missing.mp4" in r.stderr and "Traceback" not in r.stderr
+    r = cli("rig", noise_video, "-o", tmp_path / "x.bvh")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    r = cli("rig", noise_video, "-o", out, "--landmarks", out)
+    assert r.returncode == 2 and "--method fit" in r.stderr
+
+
+def test_rig_on_held_out_renders(tmp_path):
+    from perfcap.face.evaluate_rig import evaluate_renders
+
+    d = tmp_path / "held_out"
+    assert cli("render", "--n", 24, "--seed", 9999, "-o", d, "--quiet").returncode == 0
+    rep = evaluate_renders(DEFAULT_RIG, d)
+    assert rep["found"] >= 22
+    assert rep["weights_mae"] < 0.08 and rep["rotation_deg_median"] < 6
+    assert rep["oracle_crop"]["weights_mae"] < 0.08
+
+
+def test_smile_tells_the_photo_pairs_apart():
+    from perfcap.face.rig import RigTracker, rig_image
+
+    tr = RigTracker(DEFAULT_RIG)
+    i_s = tr.names.index("mouthSmile_L"), tr.names.index("mouthSmile_R")
+    ordered = []
+    for k in range(1, 9):
+        s = []
+        for kind in ("03_neutral", "08_smiling"):
+            p = shared_path("data", "face", "more", "images", f"frl_{k:03d}_{kind}.jpg")
+            w, _, ok = rig_image(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB), tr)
+            assert ok
+            s.append(w[list(i_s)].mean())
+        ordered.append(s[1] > s[0])
+    assert sum(ordered) >= 7
+
+
+def test_hold_lost_and_blink_events():
+    v = np.array([[1.0], [2.0], [np.nan], [np.nan], [5.0]])
+    f = np.array([False, True, False, False, True])
+    assert hold_lost(v, f)[:, 0].tolist() == [0.0, 2.0, 2.0, 2.0, 5.0]
+    a = np.array([0, 0.9, 0.9, 0, 0, 0, 0, 0.8, 0, 0, 0, 0, 0.0])
+    b = np.array([0, 0, 0.9, 0.9, 0, 0, 0, 0, 0, 0, 0.7, 0.7, 0.0])
+    assert events(a) == [(1, 3), (7, 8)]
+    m = match_events(events(a), events(b))
+    assert m["precision"] == 0.5 and m["recall"] == 0.5 and m["n_ref"] == 2
+
+
+def test_shipped_rig_model_loads_and_is_small():
+    from perfcap.face.rig_train import load_rig
+
+    assert DEFAULT_RIG.stat().st_size < 50e6
+    model, pkg = load_rig(DEFAULT_RIG)
+    assert pkg["format"] == "perfcap-face-rig" and len(pkg["meta"]["names"]) == 53
+    assert (REPO_ROOT / "models" / "face" / "rig.card.md").exists()
