@@ -167,3 +167,31 @@ def test_usd_head_passes_the_validators(animated_head):
     errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
     assert [e.GetMessage() for e in errors] == []
     assert stage.GetEndTimeCode() == curves["frames"] - 1 and stage.GetTimeCodesPerSecond() == curves["fps"]
+
+
+@pytest.fixture(scope="module")
+def rigged_head(tmp_path_factory):
+    """Real video (franck, 2 s) read by `perfcap face rig` to the ICT head as glTF and FBX, and to curves."""
+    d = tmp_path_factory.mktemp("face_head")
+    video = shared_path("data", "face", "franck.mp4")
+    args = ["--start", "4320", "--max-frames", "48", "--quiet", "--threads", "1"]
+    for out in ("face.glb", "face.fbx"):
+        assert main(["face", "rig", str(video), "-o", str(d / out), *args]) == 0
+    assert main(["face", "rig", str(video), "-o", str(d / "face.json"), "--names", "ict", *args]) == 0
+    return d, json.loads((d / "face.json").read_text())
+
+
+@pytest.mark.parametrize("suffix", ["glb", "fbx"])
+def test_blender_plays_the_face_rig_on_the_head(rigged_head, suffix):
+    d, curves = rigged_head
+    frames = [0, 24, 47]
+    got = blender_read(d / f"face.{suffix}", curves["fps"], frames)
+    assert len(got["shape_key_names"]) == 53
+    assert max(curves["curves"]["jawOpen"]) > 0.05 and max(curves["curves"]["mouthSmile_L"]) > 0.05
+    for f in frames:
+        for name in got["shape_key_names"]:
+            assert abs(got["shape_keys"][str(f)][name] - curves["curves"][name][f]) <= 1e-3, (f, name)
+    r = subprocess.run(["node", str(REPO_ROOT / "tools" / "gltf" / "validate.mjs"), str(d / "face.glb")],
+                       capture_output=True, text=True, timeout=120)
+    issues = json.loads(r.stdout)["issues"]
+    assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]

@@ -147,3 +147,22 @@ def test_shipped_rig_model_loads_and_is_small():
     model, pkg = load_rig(DEFAULT_RIG)
     assert pkg["format"] == "perfcap-face-rig" and len(pkg["meta"]["names"]) == 53
     assert (REPO_ROOT / "models" / "face" / "rig.card.md").exists()
+
+
+def test_train_rig_trains_resumes_and_exports(tmp_path):
+    from perfcap.face.rig_train import load_rig
+
+    tr, va, run, out = tmp_path / "tr", tmp_path / "va", tmp_path / "run", tmp_path / "rig.pt"
+    assert cli("render", "--n", 12, "--seed", 1, "-o", tr, "--quiet").returncode == 0
+    assert cli("render", "--n", 6, "--seed", 2, "-o", va, "--quiet").returncode == 0
+    args = ["train-rig", tr, "--val", va, "-o", run, "--batch", 8, "--eval-every", 2, "--threads", 1, "--quiet"]
+    r = cli(*args, "--steps", 2)
+    assert r.returncode == 0, r.stderr
+    r = cli(*args, "--steps", 4, "--export", out)
+    assert r.returncode == 0 and "resumed from" in r.stderr and "at step 2" in r.stderr, r.stderr
+    model, pkg = load_rig(out)
+    assert pkg["step"] == 4 and len(pkg["meta"]["dead_zone"]) == 53 and len(pkg["history"]) == 2
+    import torch
+
+    stored = torch.load(out, weights_only=True)["model"].values()
+    assert all(v.dtype == torch.float16 for v in stored if v.is_floating_point())  # shipped in half precision

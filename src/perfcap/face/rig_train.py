@@ -34,8 +34,8 @@ from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
 from perfcap.face.model import RigConfig, RigNet, n_params
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
-from perfcap.face.train import _lr, export_model, load_net
-from perfcap.modelfile import load_checkpoint, plain
+from perfcap.face.train import _lr, export_model, load_net, resume_from, save_checkpoint
+from perfcap.modelfile import plain
 
 
 @dataclass
@@ -225,24 +225,14 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
     step, best, history, t_spent = 0, float("inf"), [], 0.0
     ck = out / "ckpt.pt"
     if resume and ck.exists():
-        st = load_checkpoint(ck, "a perfcap face rig training checkpoint")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        step, best, history, t_spent = st["step"], st["best"], st["history"], st.get("time_s", 0.0)
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
-        print(f"resumed from {ck} at step {step}", file=sys.stderr)
+        step, best, history, t_spent = resume_from(ck, model, opt, rng, "a perfcap face rig training checkpoint")
     aug = AugmentConfig()
     s = cfg.model.size
     meta = {"train": [str(d) for d in train_dirs], "val": str(val_dir), "train_renders": len(tr),
             "val_renders": len(va), "names": tr.names}
 
     def save(path: Path) -> None:
-        st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
-              "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg),
-              "model_config": cfg.model.to_dict(), "meta": meta, "time_s": t_spent}
-        with atomic_path(path) as tmp:
-            torch.save(plain(st), tmp)
+        save_checkpoint(path, model, opt, rng, cfg, meta, step, best, history, t_spent)
 
     bar = None
     if progress:

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perfcap.face.crop import MARGIN, Crop, crop_from_points
+from perfcap.face.crop import Crop, crop_from_points
 from perfcap.face.pose import POSE_NAMES, Camera, head_matrix, to_camera
 from perfcap.face.render import HeadMesh, Lighting, Posed, Renderer, vertex_normals
 

@@ -125,6 +125,29 @@ def val_nme(model: LandmarkNet, images: np.ndarray, pts: np.ndarray, bf16: bool 
     return float(np.mean(errs))
 
 
+def resume_from(ck: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
+                what: str) -> tuple[int, float, list, float]:
+    """Load a training checkpoint's model, optimiser and RNG states in place; ``(step, best, history,
+    seconds trained)``."""
+    st = load_checkpoint(ck, what)
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["opt"])
+    rng.bit_generator.state = st["rng"]
+    torch.set_rng_state(st["torch_rng"])
+    print(f"resumed from {ck} at step {st['step']}", file=sys.stderr)
+    return st["step"], st["best"], st["history"], st.get("time_s", 0.0)
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
+                    cfg, meta: dict, step: int, best: float, history: list, t_spent: float) -> None:
+    """A resumable training checkpoint of tensors and plain data (it loads with ``weights_only``)."""
+    st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
+          "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg),
+          "model_config": cfg.model.to_dict(), "meta": meta, "time_s": t_spent}
+    with atomic_path(path) as tmp:
+        torch.save(plain(st), tmp)
+
+
 def train(
     video: str | os.PathLike, labels: Labels, out_dir: str | os.PathLike, cfg: TrainConfig,
     resume: bool = True, progress: bool = True, init: str | os.PathLike | None = None,
@@ -175,13 +198,7 @@ def train(
     step, best, history, t_spent = 0, float("inf"), [], 0.0
     ck = out / "ckpt.pt"
     if resume and ck.exists():
-        st = load_checkpoint(ck, "a perfcap face training checkpoint")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        step, best, history, t_spent = st["step"], st["best"], st["history"], st.get("time_s", 0.0)
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
-        print(f"resumed from {ck} at step {step}", file=sys.stderr)
+        step, best, history, t_spent = resume_from(ck, model, opt, rng, "a perfcap face training checkpoint")
     aug = AugmentConfig() if cfg.augment else AugmentConfig.off()
     s = cfg.model.size
     meta = {"video": Path(video).name, "n_frames": n_frames, "split": sp, "train_frames": len(tr.frames),
@@ -190,12 +207,8 @@ def train(
     if init is not None:
         meta["init"] = Path(init).name
 
-    def save(path: Path, extra: dict | None = None) -> None:
-        st = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "history": history,
-              "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg),
-              "model_config": cfg.model.to_dict(), "meta": meta, "time_s": t_spent}
-        with atomic_path(path) as tmp:
-            torch.save(plain(st), tmp)  # tensors and plain data: loads with weights_only
+    def save(path: Path) -> None:
+        save_checkpoint(path, model, opt, rng, cfg, meta, step, best, history, t_spent)
 
     bar = None
     if progress:
