@@ -17,7 +17,7 @@ FORBIDDEN = {"--out", "--json", "--bf16", "--no-bf16", "--no-aug", "--frames", "
 # commands without a main output of their own (they train into a checkpoint named by a config, print a table,
 # or their main output is a report)
 NO_OUTPUT = {("body", "train"), ("body", "evaluate"), ("body", "evaluate-gaps"), ("body", "layout-check"),
-             ("speech", "evaluate"), ("face", "evaluate")}
+             ("speech", "evaluate"), ("face", "evaluate"), ("face", "evaluate-rig")}
 
 
 def _visible(p: argparse.ArgumentParser):

@@ -323,7 +323,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "default: the rig network's own)")
     q.add_argument("--preview", help="also a video of the input beside the ICT head it drives (.mp4, .mov, .mkv)")
     q.add_argument("--smooth", type=float, default=1.0, help="one-euro filter strength (0: off)")
-    q.add_argument("--min-score", type=float, default=0.5, help="face score below this marks a frame lost")
+    q.add_argument("--min-score", type=float, default=0.9, help="face score below this marks a frame lost")
     q.add_argument("--names", default="arkit", choices=["arkit", "ict"], help="control names in the output")
     _range_args(q)
     add_threads(q)

@@ -4,7 +4,8 @@ Two methods, one output (:class:`RigResult`):
 - ``cnn`` (the talk's "fully automatic capture"): :class:`RigTracker` runs the image-to-rig network on a
   crop of each frame. It tracks by itself, like the landmark tracker (:mod:`perfcap.face.track`, whose loop
   it reuses): the crop of frame ``t`` comes from the landmarks the network gave for frame ``t-1``, a face
-  score below ``min_score`` marks the frame lost, and lost frames are searched anew over a grid of windows.
+  score below ``min_score`` (:data:`MIN_SCORE`) marks the frame lost, and lost frames are searched anew
+  over a grid of windows.
   The head rotation comes from the network as the crop shows it, turned back into the camera frame
   (:func:`perfcap.face.pose.head_from_view`); the translation is the least-squares fit of the model's
   landmarks to the network's (:func:`perfcap.face.pose.solve_translation`).
@@ -42,6 +43,9 @@ from perfcap.face.track import Tracker, _grown
 from perfcap.face.video import iter_frames, video_info
 
 DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
+# face score below which a frame is lost: real faces on franck's validation split all score >= 0.999, and a
+# frame of coloured noise reached 0.89
+MIN_SCORE = 0.9
 INNER = np.arange(17, 68)  # landmarks that do not slide with the head's turn (the jaw contour does)
 
 
@@ -107,7 +111,7 @@ class RigTracker(Tracker):
     """The rig network plus tracking state. :meth:`infer` (one crop) returns landmarks and face score like
     the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
 
-    def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = 0.5):
+    def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE):
         torch.set_num_threads(threads)
         self.model, self.pkg = load_rig(model_path)
         self.model_path = str(model_path)
@@ -160,7 +164,7 @@ def model_landmarks(weights: np.ndarray) -> np.ndarray:
 
 def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, method: str = "cnn",
               smooth: float = 1.0, camera: Camera | None = None, start: int = 0, stop: int | None = None,
-              threads: int = 1, landmarks=None, progress: bool = False, min_score: float = 0.5) -> RigResult:
+              threads: int = 1, landmarks=None, progress: bool = False, min_score: float = MIN_SCORE) -> RigResult:
     """Rig controls for frames ``start .. stop-1`` of ``video`` (see the module docstring).
 
     ``landmarks``: for ``method="fit"``, a :class:`perfcap.face.labels.Labels` of the video (e.g. from
