@@ -143,3 +143,11 @@ def test_train_init_starts_from_the_model_and_checks_points(tmp_path, labels, fr
     five = Labels(small.frames, small.points[:, :5], small.found, None, small.width, small.height, small.fps)
     with pytest.raises(PerfcapError, match="68 landmarks, the labels have 5"):
         train(franck, five, tmp_path / "run5", cfg, progress=False, init=MODEL)
+
+
+def test_fit_actor_refuses_labels_that_miss_a_split(tmp_path, clip, labels, capsys):
+    video, _ = clip
+    part = save_labels(labels.subset(labels.frames < 130), tmp_path / "part.npz")  # nothing in 144-159
+    rc, so, se = run(["face", "fit-actor", str(video), "-o", str(tmp_path / "a.pt"), "--labels", str(part),
+                      *QUICK], capsys)
+    _one_error(rc, so, se, "no labelled face in the test split (frames 144-159)")

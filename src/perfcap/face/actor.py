@@ -11,8 +11,9 @@ model, a model card beside it (``NAME.card.md``) and, when the teacher labelled 
 (``NAME_labels.npz``), so the card's command reproduces the model.
 
 Why fine-tune rather than train afresh: the shipped tracker already knows faces, crops and the 68-point
-layout; a few hundred steps move it to a new face, lighting and camera, where a fresh network needs
-thousands (franck: 4000 steps, 29 min). Defaults measured in ``docs/face-actor.md``.
+layout and only has to move to a new face, lighting and camera; with the same 1200 steps a network
+trained from scratch ended 10-20 % worse on validation and test on two clips. Measurements and the
+choice of the defaults: ``docs/face-actor.md``.
 
 Imports of torch and the training code are inside the functions: the CLI's parser reads the defaults
 here without loading torch.
@@ -106,8 +107,6 @@ def track_speed(video: str | os.PathLike, lab, frames: tuple[int, int], model: s
     """Frames per second of crop + network (the per-frame cost of tracking) on the labelled frames in
     ``frames`` (half-open range), crops from the labels. evaluate()'s own figure on a split of a few dozen
     frames is mostly the one-off face search of the cold start (~0.2 s), so it is not used here."""
-    import numpy as np
-
     from perfcap.face.crop import crop_from_points
     from perfcap.face.track import Tracker
     from perfcap.face.video import read_frames
@@ -140,7 +139,7 @@ def fit_actor(
     ``failure_rate``/``lost_rate``); times in seconds.
     """
     from perfcap.config import cpu_has_fast_bf16
-    from perfcap.face.labels import load_labels, save_labels
+    from perfcap.face.labels import check_against_video, load_labels, save_labels
     from perfcap.face.train import TrainConfig, export_model, load_model, time_split, train
     from perfcap.face.video import video_info
 
@@ -171,17 +170,15 @@ def fit_actor(
         raise PerfcapError(f"{where}: {lab.n_points} points per frame, the base model {base} has {k}; "
                            "give labels of the same landmark set")
     n_frames = info.n_frames or int(lab.frames.max()) + 1
-    from perfcap.face.labels import check_against_video
-
     check_against_video(lab, n_frames, info.width, info.height, where=str(labels or "the labels"))
     counts = split_counts(lab, n_frames)
     empty = [s for s, n in counts.items() if n == 0]
     if empty:
         sp = time_split(n_frames)
+        where = ", ".join(f"{sp[s][0]}-{sp[s][1] - 1}" for s in empty)
         raise PerfcapError(f"{video}: no labelled face in the {' and '.join(empty)} split"
-                           f"{'s' if len(empty) > 1 else ''} (frames "
-                           + ", ".join(f"{sp[s][0]}-{sp[s][1] - 1}" for s in empty)
-                           + "); a fine-tune needs faces in all three: give a longer video or labels that cover it")
+                           f"{'s' if len(empty) > 1 else ''} (frames {where}); a fine-tune needs faces in "
+                           "all three: give a longer video or labels that cover it")
 
     tmp = tempfile.TemporaryDirectory(prefix="perfcap-fit-actor-") if work_dir is None else None
     wd = Path(tmp.name if tmp else work_dir)
@@ -218,7 +215,7 @@ def fit_actor(
         "time_s": {"label": round(t_label, 1), "train": round(t_train, 1), "evaluate": round(t_eval, 1),
                    "total": round(time.time() - t_start, 1)},
         "fps_video": info.fps, "fps_track": fps,
-        "tuned": {k: tuned[k] for k in ("val", "test")}, "base_scores": {k: base_sc[k] for k in ("val", "test")},
+        "tuned": tuned, "base_scores": base_sc,
         "command": command_line(video, out, steps, None if labels is None else str(labels), base, threads, lr,
                                 batch, fp32),
         "width": info.width, "height": info.height,
