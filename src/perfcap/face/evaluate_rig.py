@@ -182,8 +182,7 @@ def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = N
         err.append(np.abs(w - r.weights[i]))
         rot.append(float(rotation_error_deg(pose[:3], r.pose[i, :3])))
     err_a, rot_a, f = np.array(err), np.array(rot), np.array(found)
-    oracle = validate(tr.model, type(r)(r.images[:n], r.landmarks[:n], r.weights[:n], r.pose[:n], r.camera[:n],
-                                        r.names), floor=tr.floor)
+    oracle = validate(tr.model, r.head(n), floor=tr.floor)
     return {"renders": n, "found": int(f.sum()), "weights_mae": float(err_a[f].mean()) if f.any() else float("nan"),
             "per_control_mae": dict(zip(r.names, err_a[f].mean(0).tolist())) if f.any() else {},
             "rotation_deg": float(rot_a[f].mean()) if f.any() else float("nan"),

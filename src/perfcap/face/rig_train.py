@@ -75,6 +75,11 @@ class Renders:
     def __len__(self) -> int:
         return len(self.images)
 
+    def head(self, n: int) -> "Renders":
+        """The first ``n`` renders."""
+        return Renders(self.images[:n], self.landmarks[:n], self.weights[:n], self.pose[:n], self.camera[:n],
+                       self.names)
+
 
 def load_renders(folders: list[str | os.PathLike]) -> Renders:
     parts = []
