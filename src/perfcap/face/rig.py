@@ -213,6 +213,9 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
         from perfcap.face.fit import fit_video
 
         if landmarks is not None:
+            if landmarks.points.shape[1] != 68:
+                raise PerfcapError(f"the fitting path needs the 68 iBUG landmarks; the landmarks given have "
+                                   f"{landmarks.points.shape[1]}")
             rows = {int(f): k for k, f in enumerate(landmarks.frames)}
             sel = [rows.get(int(f)) for f in idx]
             pts = np.stack([landmarks.points[k] if k is not None else np.full((68, 2), np.nan) for k in sel])
