@@ -166,3 +166,19 @@ def test_train_rig_trains_resumes_and_exports(tmp_path):
 
     stored = torch.load(out, weights_only=True)["model"].values()
     assert all(v.dtype == torch.float16 for v in stored if v.is_floating_point())  # shipped in half precision
+
+
+def test_a_face_lost_for_a_stretch_is_marked_and_found_again(tmp_path, franck):
+    from perfcap.face.video import read_frames
+
+    from .conftest import write_video
+
+    _, faces = read_frames(franck, list(range(4320, 4332)))
+    rng = np.random.default_rng(1)
+    gap = [np.full_like(faces[0], int(rng.integers(0, 255))) for _ in range(6)]  # the camera covered
+    video = write_video(tmp_path / "gap.mp4", list(faces[:6]) + gap + list(faces[6:]))
+    out = tmp_path / "gap.csv"
+    r = cli("rig", video, "-o", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    found = read(out)["found"]
+    assert found[:6].all() and not found[6:12].any() and found[13:].all()  # re-acquired within a frame
