@@ -138,6 +138,19 @@ class RigTracker(Tracker):
         self.last = (w if self.floor is None else dead_zone(w, self.floor), rot[0].numpy(), crop)
         return from_crop(q, m), 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
 
+    def acquire(self, rgb: np.ndarray) -> tuple[Crop | None, np.ndarray | None, float]:
+        """The landmark tracker's search, then a check that the face stays a face when its crop moves: the
+        worst score over four shifted and rescaled crops is the score. Real faces keep their score (all >=
+        0.999 on franck's validation split); a high score on noise or texture rarely survives the move."""
+        crop, pts, sc = super().acquire(rgb)
+        if crop is None:
+            return crop, pts, sc
+        d, s = 0.06 * crop.size, crop.size
+        moved = [Crop(crop.cx + dx, crop.cy + dy, s * f, crop.angle)
+                 for dx, dy, f in ((d, 0, 1.08), (-d, 0, 0.92), (0, d, 0.92), (0, -d, 1.08))]
+        _, scores = self.infer_batch(rgb, moved)
+        return crop, pts, float(min(sc, scores.min()))
+
     def infer_batch(self, rgb: np.ndarray, crops: list[Crop]) -> tuple[np.ndarray, np.ndarray]:
         ms = [crop_matrix(c, self.size) for c in crops]
         g = to_gray(rgb)
