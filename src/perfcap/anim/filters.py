@@ -132,3 +132,20 @@ def one_euro(
         prev = prev + a * (x[t] - prev)
         out[t] = prev
     return out
+
+
+def hold_last(values: np.ndarray, valid: np.ndarray, before: str = "zero") -> np.ndarray:
+    """``values`` ``[N, C]`` with each invalid row (``valid`` ``[N]`` false) replaced by the last valid row
+    before it. Rows before the first valid one: ``before="zero"`` zeros, ``"first"`` the first valid row.
+    All zeros when nothing is valid."""
+    values = np.asarray(values)
+    if not valid.any():
+        return np.zeros_like(values)
+    src = np.maximum.accumulate(np.where(valid, np.arange(len(valid)), -1))
+    first = src < 0
+    out = values[np.where(first, int(np.flatnonzero(valid)[0]), src)]
+    if before == "zero":
+        out[first] = 0
+    elif before != "first":
+        raise ValueError(f"before={before!r} (zero or first)")
+    return out

@@ -238,6 +238,22 @@ def _evaluate_rig(a: argparse.Namespace) -> int:
     return 0
 
 
+def _training_args(q: argparse.ArgumentParser, folder: str, steps: int, batch: int) -> None:
+    """The options both face trainings take: checkpoint folder, schedule, size, precision, export."""
+    add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default=folder, metavar="FOLDER")
+    q.add_argument("--steps", type=int, default=steps, help="training steps")
+    q.add_argument("--batch", type=int, default=batch, help="crops per step")
+    q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
+    q.add_argument("--size", type=int, default=96, help="crop side in pixels")
+    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
+    q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
+    add_threads(q)
+    q.add_argument("--eval-every", type=int, default=500, help="validate (and keep the best) every N steps")
+    q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    q.add_argument("--export", help="also write the shipped model (fp16) here at the end (.pt)")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def _range_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--start", type=int, default=0, help="first frame")
     add_max_frames(q, "at most this many frames from --start (default: to the end)")
@@ -263,19 +279,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = fs.add_parser("train", help="train the per-actor landmark CNN")
     q.add_argument("video", help="the actor's video")
     q.add_argument("--labels", required=True, help=LABELS_HELP)
-    add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default="runs/face", metavar="FOLDER")
-    q.add_argument("--steps", type=int, default=6000, help="training steps")
-    q.add_argument("--batch", type=int, default=64, help="crops per step")
-    q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
-    q.add_argument("--size", type=int, default=96, help="crop side in pixels")
+    _training_args(q, "runs/face", steps=6000, batch=64)
     q.add_argument("--no-augment", action="store_true", help="train without augmentation (for comparison)")
-    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
-    q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
-    add_threads(q)
-    q.add_argument("--eval-every", type=int, default=500, help="validate (and keep the best) every N steps")
-    q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
-    q.add_argument("--export", help="also write the shipped model (fp16) here at the end (.pt)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=_train)
 
     from perfcap.face import actor  # standard library only at import: the defaults, no torch
@@ -337,18 +342,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--real-labels", default=str(DEFAULT_LABELS),
                    help="that video's landmarks (default: the shipped franck labels)")
     q.add_argument("--real-frac", type=float, default=0.2, help="share of each batch from --real-video")
-    add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default="runs/face_rig", metavar="FOLDER")
-    q.add_argument("--steps", type=int, default=5000, help="training steps")
-    q.add_argument("--batch", type=int, default=96, help="crops per step")
-    q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
-    q.add_argument("--size", type=int, default=96, help="crop side in pixels")
-    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
-    q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
-    add_threads(q)
-    q.add_argument("--eval-every", type=int, default=500, help="validate (and keep the best) every N steps")
-    q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
-    q.add_argument("--export", help="also write the shipped model (fp16) here at the end (.pt)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    _training_args(q, "runs/face_rig", steps=5000, batch=96)
     q.set_defaults(func=_train_rig)
 
     q = fs.add_parser("evaluate-rig", help="rig accuracy: held-out renders, real video and photos vs MediaPipe")

@@ -33,11 +33,11 @@ CLIPS = ["liveportrait_d3", "liveportrait_d6", "liveportrait_d9", "liveportrait_
 
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """:func:`perfcap.speech.evaluate.pearson` over the pairs where both are finite (NaN under 3)."""
+    from perfcap.speech.evaluate import pearson as r
+
     ok = np.isfinite(a) & np.isfinite(b)
-    a, b = a[ok], b[ok]
-    if len(a) < 3 or a.std() < 1e-9 or b.std() < 1e-9:
-        return float("nan")
-    return float(np.corrcoef(a, b)[0, 1])
+    return r(a[ok], b[ok]) if ok.sum() >= 3 else float("nan")
 
 
 def blink_threshold(x: np.ndarray, floor: float = 0.05) -> float:
@@ -151,14 +151,11 @@ def evaluate_photos(model, method: str = "cnn") -> dict:
 
 def _fit_still(rgb: np.ndarray, tr) -> tuple[np.ndarray, np.ndarray, bool]:
     """The fitting path on one image: the rig network's landmarks, fitted."""
-    from perfcap.face.crop import crop_from_points
     from perfcap.face.fit import fit_video
 
-    crop, p, sc = tr.acquire(rgb)
-    if crop is None or sc < tr.min_score:
+    p, _ = tr.find_still(rgb)
+    if p is None:
         return np.zeros(53, np.float32), np.zeros(6, np.float32), False
-    for _ in range(2):
-        p, sc = tr.infer(rgb, crop_from_points(p))
     fr = fit_video(p[None], np.array([True]), rgb.shape[1], rgb.shape[0], 30.0)
     return np.nan_to_num(fr.weights[0]), np.nan_to_num(fr.pose[0]), bool(fr.found[0])
 

@@ -51,6 +51,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from perfcap.anim.filters import hold_last
 from perfcap.config import shared_path
 from perfcap.errors import PerfcapError
 from perfcap.face.pose import FRONTAL, POSE_NAMES, Camera, head_angles
@@ -176,23 +177,13 @@ class FitResult:
             raise PerfcapError(f"face fit curves: lost={lost!r} (hold or nan)")
         values = np.concatenate([self.weights, self.pose], axis=1)
         if lost == "hold":
-            values = _hold(values, self.found)
+            values = hold_last(values, self.found, before="first")
         values = np.concatenate([values, self.found[:, None].astype(float)], axis=1)
         meta = {"source": "perfcap.face.fit", "camera": asdict(self.camera),
                 "identity": [round(float(b), 4) for b in self.identity], "held_at_zero": list(self.held),
                 "lost_frames": "found = 0, " + ("values of the last found frame" if lost == "hold" else "NaN"),
                 **self.meta}
         return Curves(list(self.names) + list(POSE_NAMES) + ["found"], values, self.fps, meta)
-
-
-def _hold(values: np.ndarray, found: np.ndarray) -> np.ndarray:
-    """``values`` ``[N, C]`` with each row of a lost frame (``found`` ``[N]`` false) replaced by the last
-    found row before it, or the first found row when none is before; zeros when nothing is found."""
-    if not found.any():
-        return np.zeros_like(values)
-    src = np.maximum.accumulate(np.where(found, np.arange(len(found)), -1))
-    src[src < 0] = int(np.flatnonzero(found)[0])
-    return values[src]
 
 
 # ---------------------------------------------------------------- the solver pieces

@@ -18,12 +18,14 @@ import numpy as np
 
 from perfcap.config import shared_path
 from perfcap.errors import PerfcapError
+from perfcap.face.ict import RANGES
 from perfcap.face.pose import Camera
 
 # ICT-FaceKit vertex ranges (README-upstream.md), [start, stop)
 PARTS = {
-    "face": (0, 9409), "head": (9409, 11248), "mouth_socket": (11248, 13294), "eye_socket": (13294, 14062),
-    "gums": (14062, 17039), "teeth": (17039, 21451), "eyeball_L": (22221, 23021), "eyeball_R": (23791, 24591),
+    "face": RANGES["face"], "head": (9409, 11248), "mouth_socket": RANGES["mouth_socket"],
+    "eye_socket": (13294, 14062), "gums": RANGES["gums"], "teeth": RANGES["teeth"], "eyeball_L": (22221, 23021),
+    "eyeball_R": (23791, 24591),
 }
 # ICT's "sclera" meshes are the clear cornea shells around the eyeballs (the "iris" meshes), left out; the
 # eyelash strips drawn opaque look like thick eyeliner, left out too
@@ -76,6 +78,9 @@ class HeadMesh:
         self.iris, self.pupil = self._eye_masks()
         self._flat_expr = self.expr.reshape(len(self.expr), -1)
         self._flat_id = self.identity.reshape(len(self.identity), len(self.neutral) * 3)
+        self._base = np.zeros((len(self.neutral), 3), np.float32)  # the fixed colours of the non-skin parts
+        for p, c in PART_ALBEDO.items():
+            self._base[self.part == list(PARTS).index(p)] = c
 
     def _feature_masks(self) -> tuple[np.ndarray, np.ndarray]:
         """Soft masks where brows (a band along landmarks 17-21, 22-26) and lips (inside the outer lip
@@ -127,10 +132,6 @@ class HeadMesh:
         the given iris colour; ``mottle [V]`` multiplies the skin (low-frequency variation); ``hair_rgb``
         paints the scalp above ``hairline_cm`` (neutral height; the brows are near 5 cm) and the back of
         the head (short hair: the head's outline and its frame around the face, not its volume)."""
-        if not hasattr(self, "_base"):
-            self._base = np.zeros((len(self.neutral), 3), np.float32)
-            for p, c in PART_ALBEDO.items():
-                self._base[self.part == list(PARTS).index(p)] = c
         a = self._base.copy()
         a[self.iris] = iris_rgb
         a[self.pupil] = (0.02, 0.02, 0.02)

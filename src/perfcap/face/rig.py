@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import functools
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +31,16 @@ import numpy as np
 import torch
 
 from perfcap.anim.curves import Curves
-from perfcap.anim.filters import one_euro
+from perfcap.anim.filters import hold_last, one_euro
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 from perfcap.face.augment import normalize, to_gray
-from perfcap.face.crop import Crop, crop_matrix, from_crop, warp
+from perfcap.face.crop import Crop, crop_from_points, crop_matrix, from_crop, warp
 from perfcap.face.pose import POSE_NAMES, Camera, crop_view, head_angles, head_from_view, solve_translation
-from perfcap.face.rig_train import dead_zone, load_rig, sixd_to_mat_np
+from perfcap.anim.rotations import sixd_to_mat
+from perfcap.face.rig_train import dead_zone, load_rig
 from perfcap.face.track import Tracker, _grown
+from perfcap.face.train import progress_bar
 from perfcap.face.video import iter_frames, video_info
 
 DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
@@ -87,11 +88,7 @@ class RigResult:
 
 def hold_lost(values: np.ndarray, found: np.ndarray) -> np.ndarray:
     """``[N, C]`` with each lost row replaced by the last found one (0 before the first)."""
-    out = np.where(found[:, None], values, np.nan)
-    idx = np.where(found, np.arange(len(found)), -1)
-    np.maximum.accumulate(idx, out=idx)
-    held = np.where(idx[:, None] >= 0, out[np.maximum(idx, 0)], 0.0)
-    return held.astype(np.float32)
+    return hold_last(values, found, before="zero").astype(np.float32)
 
 
 def smooth_rig(weights: np.ndarray, pose: np.ndarray, found: np.ndarray, fps: float,
@@ -151,6 +148,17 @@ class RigTracker(Tracker):
         _, scores = self.infer_batch(rgb, moved)
         return crop, pts, float(min(sc, scores.min()))
 
+    def find_still(self, rgb: np.ndarray, refine: int = 2) -> tuple[np.ndarray | None, float]:
+        """A still image's face: searched for (no previous frame), then the crop re-centred on the
+        network's own landmarks ``refine`` times; ``(points [68, 2] px, score)``, or ``(None, score)``
+        when no face scores ``min_score``. :attr:`last` then holds the final crop's reading."""
+        crop, p, sc = self.acquire(rgb)
+        if crop is None or sc < self.min_score:
+            return None, sc
+        for _ in range(refine):
+            p, sc = self.infer(rgb, crop_from_points(p))
+        return p, sc
+
     def infer_batch(self, rgb: np.ndarray, crops: list[Crop]) -> tuple[np.ndarray, np.ndarray]:
         ms = [crop_matrix(c, self.size) for c in crops]
         g = to_gray(rgb)
@@ -184,6 +192,9 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     ``perfcap face track``) to fit instead of the rig network's own landmarks."""
     if method not in ("cnn", "fit"):
         raise PerfcapError(f"unknown rig method {method!r} (cnn, fit)")
+    if landmarks is not None and landmarks.points.shape[1] != 68:
+        raise PerfcapError(f"the fitting path needs the 68 iBUG landmarks; the landmarks given have "
+                           f"{landmarks.points.shape[1]}")
     info = video_info(video)
     cam = camera or Camera.default(info.width, info.height)
     tr = RigTracker(model, threads=threads, min_score=min_score)
@@ -192,25 +203,19 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
     pts = np.full((cap, 68, 2), np.nan, np.float32)
     w_all, pose = np.zeros((cap, len(names)), np.float32), np.zeros((cap, 6), np.float32)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        total = (stop or info.n_frames or 0) - start
-        bar = tqdm(total=max(total, 0) or None, desc="face rig", file=sys.stderr,
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    bar = progress_bar(max((stop or info.n_frames or 0) - start, 0) or None, "face rig") if progress else None
     t0 = time.time()
     n = 0
-    for i, p, sc, _ in tr.track_frames(iter_frames(video, start, stop)):
+    # given landmarks are fitted as they are: the frames are only counted, the network is not run
+    given = method == "fit" and landmarks is not None
+    frames = ((i, None, 0.0, None) for i, _ in iter_frames(video, start, stop)) if given \
+        else tr.track_frames(iter_frames(video, start, stop))
+    for i, p, sc, _ in frames:
         if n == len(idx):
             idx, score, found, pts, w_all, pose = (_grown(a) for a in (idx, score, found, pts, w_all, pose))
         idx[n], score[n] = i, sc
         if p is not None and tr.last is not None:
-            w, rot6, crop = tr.last
-            r = head_from_view(sixd_to_mat_np(rot6.astype(np.float64)), crop_view(cam, crop.cx, crop.cy, crop.angle))
-            t = solve_translation(model_landmarks(w)[INNER], r, p[INNER], cam)
-            found[n], pts[n], w_all[n] = True, p, w
-            pose[n] = np.concatenate([head_angles(r), t])
+            found[n], pts[n], w_all[n], pose[n] = True, p, tr.last[0], head_pose(tr.last, p, cam)
         n += 1
         if bar is not None:
             bar.update(1)
@@ -225,10 +230,7 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     if method == "fit":
         from perfcap.face.fit import fit_video
 
-        if landmarks is not None:
-            if landmarks.points.shape[1] != 68:
-                raise PerfcapError(f"the fitting path needs the 68 iBUG landmarks; the landmarks given have "
-                                   f"{landmarks.points.shape[1]}")
+        if given:
             rows = {int(f): k for k, f in enumerate(landmarks.frames)}
             sel = [rows.get(int(f)) for f in idx]
             pts = np.stack([landmarks.points[k] if k is not None else np.full((68, 2), np.nan) for k in sel])
@@ -248,19 +250,20 @@ def rig_image(rgb: np.ndarray, tracker: RigTracker, camera: Camera | None = None
               refine: int = 2) -> tuple[np.ndarray, np.ndarray, bool]:
     """One still image: ``(weights [53], pose [6], found)``; the face is searched for (no previous frame)
     and the crop re-centred on the network's landmarks ``refine`` times."""
-    from perfcap.face.crop import crop_from_points
-
     cam = camera or Camera.default(rgb.shape[1], rgb.shape[0])
-    crop, p, sc = tracker.acquire(rgb)
-    if crop is None or sc < tracker.min_score:
+    p, sc = tracker.find_still(rgb, refine)
+    if p is None:
         return np.zeros(tracker.model.cfg.n_controls, np.float32), np.zeros(6, np.float32), False
-    for _ in range(refine):
-        crop = crop_from_points(p)
-        p, sc = tracker.infer(rgb, crop)
-    w, rot6, crop = tracker.last
-    r = head_from_view(sixd_to_mat_np(rot6.astype(np.float64)), crop_view(cam, crop.cx, crop.cy, crop.angle))
-    t = solve_translation(model_landmarks(w)[INNER], r, p[INNER], cam)
-    return w, np.concatenate([head_angles(r), t]).astype(np.float32), bool(sc >= tracker.min_score)
+    return tracker.last[0], head_pose(tracker.last, p, cam).astype(np.float32), bool(sc >= tracker.min_score)
+
+
+def head_pose(last: tuple[np.ndarray, np.ndarray, Crop], points: np.ndarray, cam: Camera) -> np.ndarray:
+    """``[6]`` pose (:data:`POSE_NAMES`) from one crop's reading ``last`` (weights, rotation 6D, crop; as
+    :attr:`RigTracker.last`) and its landmarks ``points [68, 2]`` px: the rotation turned from the crop's
+    view into the camera frame, the translation fitted to the inner landmarks."""
+    w, rot6, crop = last
+    r = head_from_view(sixd_to_mat(rot6.astype(np.float64)), crop_view(cam, crop.cx, crop.cy, crop.angle))
+    return np.concatenate([head_angles(r), solve_translation(model_landmarks(w)[INNER], r, points[INNER], cam)])
 
 
 

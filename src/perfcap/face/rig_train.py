@@ -28,13 +28,14 @@ import torch
 import torch.nn.functional as F
 
 from perfcap.anim.io import atomic_path, read_npz, write_text_atomic
+from perfcap.anim.rotations import mat_angle, sixd_to_mat
 from perfcap.errors import PerfcapError, no_such
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
 from perfcap.face.model import RigConfig, RigNet, n_params
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
-from perfcap.face.train import _lr, export_model, load_net, resume_from, save_checkpoint
+from perfcap.face.train import _lr, export_model, load_net, progress_bar, resume_from, save_checkpoint
 from perfcap.modelfile import plain
 
 
@@ -151,15 +152,6 @@ def negative_sample(size: int, aug: AugmentConfig, rng: np.random.Generator, fra
     return normalize(photometric(bg, aug, rng))
 
 
-def sixd_to_mat_np(d: np.ndarray) -> np.ndarray:
-    """``[..., 6]`` -> ``[..., 3, 3]`` by Gram-Schmidt (columns)."""
-    a, b = d[..., :3], d[..., 3:]
-    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b - (x * b).sum(-1, keepdims=True) * x
-    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    return np.stack([x, y, np.cross(x, y)], axis=-1)
-
-
 @torch.no_grad()
 def validate(model: RigNet, r: Renders, bf16: bool = False, floor: np.ndarray | None = None) -> dict:
     """Weights MAE, head rotation error (deg, in the view of the crop) and landmark error (crop units) on
@@ -179,9 +171,9 @@ def validate(model: RigNet, r: Renders, bf16: bool = False, floor: np.ndarray | 
         if floor is not None:
             w = dead_zone(w, floor)
         maes.append(np.abs(w - np.stack([b[2] for b in batch])).mean(1))
-        rp, rt = sixd_to_mat_np(rot.float().numpy().astype(np.float64)), sixd_to_mat_np(np.stack([b[3] for b in batch]).astype(np.float64))
-        tr = np.einsum("nij,nij->n", rp, rt)
-        rots.append(np.rad2deg(np.arccos(np.clip((tr - 1) / 2, -1, 1))))
+        rp = sixd_to_mat(rot.float().numpy().astype(np.float64))
+        rt = sixd_to_mat(np.stack([b[3] for b in batch]).astype(np.float64))
+        rots.append(np.rad2deg(mat_angle(rp, rt)))
         pts_err.append(np.abs(p.float().numpy() - np.stack([b[1] for b in batch])).mean((1, 2)))
     model.train()
     mae, rot = np.concatenate(maes), np.concatenate(rots)
@@ -239,12 +231,7 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
     def save(path: Path) -> None:
         save_checkpoint(path, model, opt, rng, cfg, meta, step, best, history, t_spent)
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=step, desc="face rig train", file=sys.stderr,
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+    bar = progress_bar(cfg.steps, "face rig train", step, dynamic_ncols=True) if progress else None
     model.train()
     n_neg = int(round(cfg.batch * cfg.neg_frac))
     n_real = int(round(cfg.batch * cfg.real_frac)) if real is not None else 0

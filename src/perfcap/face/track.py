@@ -12,7 +12,6 @@ jitter; ``smooth`` sets its strength (0: off).
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ from perfcap.errors import PerfcapError, check_suffix
 from perfcap.face.augment import normalize, to_gray
 from perfcap.face.crop import Crop, CropStabilizer, crop_from_points, crop_matrix, from_crop, search_windows, warp
 from perfcap.face.labels import Labels, save_labels
-from perfcap.face.train import load_model
+from perfcap.face.train import load_model, progress_bar
 from perfcap.face.video import VideoWriter, iter_frames, video_info
 
 
@@ -164,13 +163,7 @@ class Tracker:
         idx, score = np.zeros(cap, np.int64), np.zeros(cap, np.float32)
         raw, crops = np.full((cap, k, 2), np.nan, np.float32), np.full((cap, 4), np.nan)
         n = 0
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            total = (stop or info.n_frames or 0) - start
-            bar = tqdm(total=max(total, 0) or None, desc="face track", file=sys.stderr,
-                       mininterval=1.0 if sys.stderr.isatty() else 30.0)
+        bar = progress_bar(max((stop or info.n_frames or 0) - start, 0) or None, "face track") if progress else None
         t0 = time.time()
         for i, pts, sc, c in self.track_frames(iter_frames(video, start, stop)):
             if n == len(idx):

@@ -125,6 +125,14 @@ def val_nme(model: LandmarkNet, images: np.ndarray, pts: np.ndarray, bf16: bool 
     return float(np.mean(errs))
 
 
+def progress_bar(total: int | None, desc: str, initial: int = 0, **kw):
+    """The face stage's progress bar on stderr: redrawn every second on a terminal, every 30 s in a log."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, file=sys.stderr,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0, **kw)
+
+
 def resume_from(ck: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
                 what: str) -> tuple[int, float, list, float]:
     """Load a training checkpoint's model, optimiser and RNG states in place; ``(step, best, history,
@@ -210,12 +218,7 @@ def train(
     def save(path: Path) -> None:
         save_checkpoint(path, model, opt, rng, cfg, meta, step, best, history, t_spent)
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=step, desc="face train", file=sys.stderr,
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+    bar = progress_bar(cfg.steps, "face train", step, dynamic_ncols=True) if progress else None
     model.train()
     n_neg = int(round(cfg.batch * cfg.neg_frac))
     loss_ema = None
