@@ -112,3 +112,24 @@ def test_crafted_model_file_is_refused_without_running_code(cmu_slice, tmp_path,
     (tmp_path / "junk.pt").write_bytes(b"\x80\x02junk")
     assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(tmp_path / "junk.pt")]) == 2
     assert main(["body", "solve", str(path), "-o", str(tmp_path / "x.bvh"), "--model", str(tmp_path)]) == 2
+
+
+def test_on_track_judges_scattered_frames_as_each_run_alone(cmu_slice):
+    """A plan's scattered frames are tested in one pass (windows laid end to end): the verdicts must be
+    those of testing each run of frames on its own, and a ghost sample must still be caught."""
+    from perfcap.body.c3d import TakeFrames
+    from perfcap.body.solve import SolveConfig, _runs, on_track
+
+    _, part = cmu_slice
+    pos, miss = part.positions.copy(), part.missing.copy()
+    pos[100, 5] += 30.0  # a ghost: one sample 30 cm off its track
+    miss[100, 5] = False
+    take = TakeFrames(pos, miss)
+    frames = np.unique(np.r_[0, 1, 2, 40, 41, 99, 100, 101, 102, 150, 151, 152, 153, 160, 238, 239])
+    vis, x, m = on_track(take, frames, part.rate_hz, SolveConfig())
+    parts = [on_track(take, np.arange(a, b), part.rate_hz, SolveConfig()) for a, b in _runs(frames)]
+    np.testing.assert_array_equal(vis, np.concatenate([p[0] for p in parts]))
+    np.testing.assert_array_equal(x, pos[frames])
+    np.testing.assert_array_equal(m, miss[frames])
+    assert not vis[list(frames).index(100), 5]  # the ghost
+    assert vis[~m].mean() > 0.95  # the real samples around it stay

@@ -129,20 +129,23 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
             lam = torch.full((f, 1), 1e-2, dtype=dt)
             g_rot, g_pos, y, x, jr = pose(theta, t, rot0, pos0)
             c = cost(x, theta, t, tgt, msk, theta_c, t_c)
+            # Jacobian [f, 3M, 3 + 3S]: root translation (through the root's parent), then rotations. One
+            # buffer for all iterations: each rewrites the same entries, the rest stay 0 (a fresh 30 MB
+            # of zeros per iteration cost as much as the product below).
+            jac = torch.zeros(f, 3 * m, 3 + 3 * s, dtype=dt)
+            wj = torch.empty_like(jac)
+            j_rot = jac[:, :, 3:].unflatten(1, (m, 3)).unflatten(-1, (s, 3))  # a view [f, M, 3, S, 3 (column)]
             for _ in range(iters):
                 r = x - tgt  # [f, M, 3]
                 res = r.norm(dim=-1)
                 irls = msk * torch.where(res < huber_cm, torch.ones_like(res), huber_cm / res.clamp_min(1e-9))
-                # Jacobian [f, 3M, 3 + 3S]: root translation (through the root's parent), then rotations.
                 b = (g_rot[:, solved_t] @ jr).transpose(-1, -2)  # [f, S, 3 (column), 3]
                 ybar = (torch.einsum("pk,fpkx->fpx", wa_pair, y[:, pair_m])
                         - w_sum[pair_m, pair_s][None, :, None] * g_pos[:, solved_t[pair_s]])  # [f, P, 3]
-                jac = torch.zeros(f, 3 * m, 3 + 3 * s, dtype=dt)
                 g_par = g_rot[:, parent] if parent >= 0 else torch.eye(3, dtype=dt).expand(f, 3, 3)
                 jac[:, :, :3] = g_par[:, None].expand(-1, m, -1, -1).reshape(f, 3 * m, 3)
-                j_rot = jac[:, :, 3:].unflatten(1, (m, 3)).unflatten(-1, (s, 3))  # a view [f, M, 3, S, 3 (column)]
                 j_rot[:, pair_m, :, pair_s] = _cross(b[:, pair_s], ybar[:, :, None, :]).permute(1, 0, 3, 2)
-                wj = jac * irls.repeat_interleave(3, dim=1)[..., None]
+                torch.mul(jac, irls.repeat_interleave(3, dim=1)[..., None], out=wj)
                 params = torch.cat([t, theta.reshape(f, -1)], dim=-1)
                 h = jac.transpose(1, 2) @ wj + torch.diag_embed(2.0 * prior).expand(f, -1, -1)
                 g = (wj.transpose(1, 2) @ r.reshape(f, -1, 1))[..., 0] + 2.0 * prior * (params - centre)

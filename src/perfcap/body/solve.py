@@ -230,24 +230,25 @@ def temporal_outliers(positions: np.ndarray, visible: np.ndarray, frames: np.nda
     ``positions [F, M, 3]`` cm, ``visible [F, M]`` bool.
     """
     f = positions.shape[0]
-    t = np.arange(f) if frames is None else np.asarray(frames)
-    best = np.full((len(t), positions.shape[1]), np.inf)  # best pair's prediction error, cm
-    near = np.full_like(best, np.inf)  # nearest single neighbour, cm per frame of distance + 1
+    t = torch.arange(f) if frames is None else torch.as_tensor(np.asarray(frames))
+    x, vis = torch.as_tensor(positions), torch.as_tensor(visible)  # torch: about twice numpy's speed here
     offsets = [k * step for k in range(-radius, radius + 1) if k]
+    here = x[t]
+    at = [x[(t + a).clamp(0, f - 1)] for a in offsets]  # each neighbour's track, gathered once
+    seen = [vis[(t + a).clamp(0, f - 1)] & ((t + a >= 0) & (t + a < f))[:, None] for a in offsets]
+    best = torch.full(here.shape[:2], float("inf"), dtype=here.dtype)  # best pair's prediction error, cm
+    near = best.clone()  # nearest single neighbour, cm per frame of distance + 1
     for i, a in enumerate(offsets):
-        ia = np.clip(t + a, 0, f - 1)
-        ok_a = visible[ia] & ((t + a >= 0) & (t + a < f))[:, None]
-        d = np.linalg.norm(positions[t] - positions[ia], axis=-1) / (1 + abs(a) / step)
-        near = np.where(ok_a, np.minimum(near, d), near)
-        for b in offsets[i + 1:]:
-            ib = np.clip(t + b, 0, f - 1)
-            ok = ok_a & visible[ib] & ((t + b >= 0) & (t + b < f))[:, None]
-            pred = positions[ia] + (positions[ib] - positions[ia]) * (-a / (b - a))
-            best = np.where(ok, np.minimum(best, np.linalg.norm(positions[t] - pred, axis=-1)), best)
+        d = torch.linalg.vector_norm(here - at[i], dim=-1) / (1 + abs(a) / step)
+        near = torch.where(seen[i], torch.minimum(near, d), near)
+        for j in range(i + 1, len(offsets)):
+            pred = at[i] + (at[j] - at[i]) * (-a / (offsets[j] - a))
+            best = torch.where(seen[i] & seen[j], torch.minimum(best, torch.linalg.vector_norm(here - pred, dim=-1)),
+                               best)
     # With one neighbour only (the end of a take, a marker coming back from a gap) the test is how far
     # it moved: more than threshold_cm per frame of distance, plus one, is no hand at 30 Hz.
-    off = np.where(np.isfinite(best), best > threshold_cm, np.isfinite(near) & (near > threshold_cm))
-    return visible[t] & off
+    off = torch.where(torch.isfinite(best), best > threshold_cm, torch.isfinite(near) & (near > threshold_cm))
+    return (vis[t] & off).numpy()
 
 
 def _runs(frames: np.ndarray) -> list[tuple[int, int]]:
@@ -256,31 +257,43 @@ def _runs(frames: np.ndarray) -> list[tuple[int, int]]:
     return [(int(r[0]), int(r[-1]) + 1) for r in np.split(frames, cut) if len(r)]
 
 
-def gather(take: TakeFrames, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions ``[n, M, 3]`` and ``missing [n, M]`` of sorted unique ``frames``."""
-    parts = [take.read(a, b) for a, b in _runs(frames)]
-    return np.concatenate([p for p, _ in parts]), np.concatenate([m for _, m in parts])
+def on_track(take: TakeFrames, frames: np.ndarray, rate_hz: float = 30.0, cfg: SolveConfig = SolveConfig()
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The samples of sorted unique ``frames`` that are visible and on their own track in time
+    (:func:`temporal_outliers`, judged with the take around them: each run of consecutive frames is seen
+    with the test's reach on both sides), ``[n, M]`` bool, with the frames' positions ``[n, M, 3]`` and
+    ``missing [n, M]``."""
+    step = frames_of(cfg.temporal_radius_s / 3, rate_hz)
+    reach, f = 3 * step, len(take)
+    # One test over all the runs, not one per run (a plan's 2,000 scattered frames are 2,000 runs): the
+    # runs' windows, merged where they touch, are read once each and laid end to end. No frame reaches
+    # into the next window: each window holds the test's reach around its runs, or ends where the take
+    # does, which only the first and the last window can.
+    windows: list[list[int]] = []
+    for a, b in _runs(np.asarray(frames)):
+        w0, w1 = max(0, a - reach), min(f, b + reach)
+        if windows and w0 <= windows[-1][1]:
+            windows[-1][1] = max(windows[-1][1], w1)
+        else:
+            windows.append([w0, w1])
+    ps, ms = zip(*(take.read(w0, w1) for w0, w1 in windows))
+    w_start, fr = np.array([w[0] for w in windows]), np.asarray(frames)
+    at = np.cumsum([0] + [len(p) for p in ps])[:-1]  # where each window starts when laid out
+    w_of = np.searchsorted(w_start, fr, side="right") - 1
+    t = fr - w_start[w_of] + at[w_of]
+    p_all, v_all = np.concatenate(ps), ~np.concatenate(ms)
+    out = temporal_outliers(p_all, v_all, t, radius=3, threshold_cm=cfg.temporal_threshold_cm, step=step)
+    return v_all[t] & ~out, p_all[t], ~v_all[t]
 
 
 def find_inliers(take: TakeFrames, frames: np.ndarray, lo: np.ndarray, hi: np.ndarray, rate_hz: float = 30.0,
                  cfg: SolveConfig = SolveConfig()) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """The samples of sorted unique ``frames`` a solve may trust, ``[n, M]`` bool: visible, on their own
-    track in time (:func:`temporal_outliers`, judged with the take around them: each run of consecutive
-    frames is read with the test's reach on both sides) and within the pairwise distance ranges ``lo``,
-    ``hi`` (:func:`remove_outliers`). Also returns the frames' positions ``[n, M, 3]`` and ``missing``."""
-    step = frames_of(cfg.temporal_radius_s / 3, rate_hz)
-    reach, f = 3 * step, len(take)
-    xs, ms, outs = [], [], []
-    for a, b in _runs(np.asarray(frames)):
-        w0, w1 = max(0, a - reach), min(f, b + reach)  # the window's ends are the take's where it reaches them
-        p, m = take.read(w0, w1)
-        t = np.arange(a - w0, b - w0)
-        outs.append(temporal_outliers(p, ~m, t, radius=3, threshold_cm=cfg.temporal_threshold_cm, step=step))
-        xs.append(p[t])
-        ms.append(m[t])
-    x, miss = np.concatenate(xs), np.concatenate(ms)
-    vis = torch.as_tensor(~miss & ~np.concatenate(outs))
-    return remove_outliers(torch.as_tensor(x, dtype=torch.float32), vis, lo, hi, cfg.distance_margin), x, miss
+    """The samples of sorted unique ``frames`` a solve may trust, ``[n, M]`` bool: on their own track
+    (:func:`on_track`) and within the pairwise distance ranges ``lo``, ``hi`` (:func:`remove_outliers`).
+    Also returns the frames' positions ``[n, M, 3]`` and ``missing``."""
+    vis, x, miss = on_track(take, frames, rate_hz, cfg)
+    return remove_outliers(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(vis), lo, hi,
+                           cfg.distance_margin), x, miss
 
 
 def take_distance_ranges(positions: np.ndarray, missing: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -500,14 +513,14 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
     f = len(take)
     bf16 = cfg.bf16()
     idx = np.unique(np.linspace(0, f - 1, min(f, cfg.plan_frames)).astype(np.int64))
-    x_idx, miss_idx = gather(take, idx)
+    vis_idx, x_idx, miss_idx = on_track(take, idx, rate_hz, cfg)
     vis_count = (~miss_idx).sum(1)
     if vis_count.max() < 4:
         raise PerfcapError(f"too few markers to solve: at most {vis_count.max()} visible in any frame")
     x = torch.as_tensor(x_idx, dtype=torch.float32)
     torso = solver.layout.indices(list(TORSO_MARKERS))
     lo, hi = take_distance_ranges(x_idx, miss_idx, solver.dist_lo, solver.dist_hi)
-    inl = find_inliers(take, idx, lo, hi, rate_hz, cfg)[0]
+    inl = remove_outliers(x, torch.as_tensor(vis_idx), lo, hi, cfg.distance_margin)
     reference = solver.reference.scaled(torso_scale(x, inl, torso, solver.reference))
     if actor is not None:
         return TakePlan(reference, actor.config.copy(), actor.skeleton, lo, hi)
