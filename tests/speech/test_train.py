@@ -40,7 +40,7 @@ def test_speed_crop_retimes_curves():
     utt = {"audio": a, "curves": curves}
     for speed in (0.8, 1.25):
         for _ in range(5):
-            au, cu = crop(utt, 200, speed, rng)
+            au, cu, _ = crop(utt, 200, speed, rng)
             env = np.abs(au).reshape(-1, 160).max(1) > 0.1
             on_a = np.flatnonzero(env)
             on_c = np.flatnonzero(cu[:, 0] > 0.5)

@@ -42,10 +42,13 @@ def cmd_train(a) -> int:
     require_folder(a.data, NO_DATA)
     if a.export:
         check_suffix(a.export, (".pt",))
+    if a.init:
+        require_file(a.init)
     cfg = TrainConfig(data=a.data, out=a.output, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
                       threads=a.threads, bf16=use_bf16(a.fp32), aug=not a.no_augment, eval_every=a.eval_every,
                       ckpt_every=a.ckpt_every, norm=a.norm, loss=a.loss, real_share=a.real_share,
-                      p_mic=a.p_mic, p_band=a.p_band, snr_db=(a.snr_min, a.snr_max))
+                      p_mic=a.p_mic, p_band=a.p_band, snr_db=(a.snr_min, a.snr_max), init=a.init or "",
+                      cue_head=a.cue_head, cue_weight=a.cue_weight)
     best = train(cfg, resume=a.resume)
     print(f"best model: {best}")
     if a.export:
@@ -78,7 +81,7 @@ def _curves_for(a):
         model = infer.get_model(a.model)
         curves = infer.animate_file(a.audio, model, a.fps, a.sharpen, a.sharpen_width, a.smooth, a.gate_db,
                                     progress=True)
-        curves.metadata = {"source": "unet", "model": str(a.model or infer.DEFAULT_MODEL.name)}
+        curves.metadata = {**curves.metadata, "source": "unet", "model": str(a.model or infer.DEFAULT_MODEL.name)}
     return curves, phones
 
 
@@ -270,6 +273,11 @@ def register(subparsers) -> None:
     p.add_argument("--p-band", type=float, default=0.3, help="probability of a band limit or codec")
     p.add_argument("--snr-min", type=float, default=0.0, help="background noise SNR range, lower end, dB")
     p.add_argument("--snr-max", type=float, default=30.0, help="background noise SNR range, upper end, dB")
+    p.add_argument("--init", default=None, help="start from this model (.pt): its weights and feature "
+                                                "normalisation (--norm then has no effect)")
+    p.add_argument("--cue-head", action="store_true",
+                   help="also learn Rhubarb's mouth shapes from the audio (animate's cues then come from it)")
+    p.add_argument("--cue-weight", type=float, default=0.05, help="the cue head's loss weight")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT/ckpt.pt")
     p.add_argument("--export", default=None, help="copy the best model here at the end (.pt)")
     p.set_defaults(func=cmd_train)

@@ -139,10 +139,7 @@ def reference_shapes(curves: np.ndarray, phones: list[Phone], fps: float = FPS) 
     """Per-frame mouth shapes ``[frames]`` (``<U1``) with the phones known: the cues of
     :func:`perfcap.speech.rules.mouth_cues_from_phones` (``H`` on long laterals), expanded to frames.
     ``min_frames=1``: no run merging, so frame k is the shape of frame k."""
-    out = np.full(len(curves), "X", "<U1")
-    for c in rules.mouth_cues_from_phones(phones, curves, fps, min_frames=1):
-        out[int(round(c["start"] * fps)):int(round(c["end"] * fps))] = c["value"]
-    return out
+    return rules.cue_frames(rules.mouth_cues_from_phones(phones, curves, fps, min_frames=1), len(curves), fps)
 
 
 def bilabial_mask(phones: list[Phone], n: int, fps: float = FPS) -> np.ndarray:
@@ -171,14 +168,18 @@ class Scored:
 
 
 def score(pred: np.ndarray, ref: np.ndarray, phones: list[Phone], group: dict,
-          pred_phones: list[Phone] | None = None, fps: float = FPS) -> Scored:
+          pred_phones: list[Phone] | None = None, fps: float = FPS, pred_shapes: np.ndarray | None = None) -> Scored:
     """Score curves ``pred`` against the reference ``ref`` (``[frames, N_CONTROLS]``, ``fps`` Hz) of the
     reference ``phones``. ``pred_phones``: the phones the predicting path knows (the rules path with a
-    transcript; its shapes then get ``H`` as ``animate --transcript`` writes them), ``None`` for the model."""
+    transcript; its shapes then get ``H`` as ``animate --transcript`` writes them), ``None`` for the model.
+    ``pred_shapes [frames]``: the mouth shapes a model's cue head gave (else they are read off ``pred``)."""
     n = min(len(pred), len(ref))
     pred, ref = np.asarray(pred[:n], np.float32), np.asarray(ref[:n], np.float32)
     ref_sh = reference_shapes(ref, phones, fps)
-    pred_sh = rules.mouth_shapes(pred) if pred_phones is None else reference_shapes(pred, pred_phones, fps)
+    if pred_shapes is not None:  # a cue head's own shapes
+        pred_sh = np.asarray(pred_shapes)[:n]
+    else:
+        pred_sh = rules.mouth_shapes(pred) if pred_phones is None else reference_shapes(pred, pred_phones, fps)
     bil = bilabial_mask(phones, n, fps)
     return Scored(group=group, pred=pred, ref=ref, closure=closure_counts(pred, phones, fps),
                   ref_closure=closure_counts(ref, phones, fps),
@@ -245,9 +246,7 @@ def grouped(items: list[Scored]) -> dict:
 # ------------------------------------------------------------------------------------------ model path
 def _run_model(model, a: np.ndarray, bf16: bool = False) -> np.ndarray:
     """What ``perfcap speech animate`` computes at 100 Hz: ``[frames, N_CONTROLS]`` from 16 kHz audio."""
-    feats = infer.features_streamed(a)
-    c = infer.predict(feats, model, bf16=bf16)
-    return infer.gate(c, a)
+    return infer.run_100hz(a, model, bf16)[0]
 
 
 def group_of(meta: dict) -> dict:
@@ -276,8 +275,8 @@ def heldout(utts: list[dict], model, bf16: bool = False) -> dict:
     """The model path on the utterances, grouped (:func:`grouped`)."""
     items = []
     for u in utts:
-        p = _run_model(model, _audio(u), bf16)
-        items.append(score(p, u["curves"], phones_of(u["meta"]), group_of(u["meta"])))
+        p, shapes = infer.run_100hz(_audio(u), model, bf16)
+        items.append(score(p, u["curves"], phones_of(u["meta"]), group_of(u["meta"]), pred_shapes=shapes))
     return grouped(items)
 
 

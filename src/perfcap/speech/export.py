@@ -81,7 +81,8 @@ def write(curves: Curves, out: str | os.PathLike, fmt: str | None = None, names:
             raise unknown_suffix(out, SUFFIX_FORMATS, "or give --format")
     if fmt not in FORMATS:
         raise PerfcapError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
-    cues = cues if cues is not None else mouth_cues(curves.values, curves.fps)
+    if cues is None:  # a cue head's own (animate puts them in the metadata), else read off the curves
+        cues = curves.metadata.get("mouthCues") or mouth_cues(curves.values, curves.fps)
     if fmt == "rhubarb-json":
         return write_text_atomic(out, rhubarb_json(cues, curves.duration, sound_file), inputs)
     if fmt == "rhubarb-tsv":

@@ -24,7 +24,7 @@ from perfcap.anim import filters
 from perfcap.anim.curves import Curves
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError, no_such
-from perfcap.speech.controls import CONTROLS
+from perfcap.speech.controls import CONTROLS, CUE_SHAPES
 from perfcap.speech.features import FPS, HOP, SR, mfcc
 from perfcap.speech.model import UNet1D, load
 
@@ -85,10 +85,10 @@ def _grid(model: UNet1D, chunk_frames: int, margin: int) -> tuple[int, int]:
 @torch.no_grad()
 def predict(feats: np.ndarray, model: UNet1D, chunk_frames: int = 6000, margin: int = 256,
             bf16: bool = False) -> np.ndarray:
-    """U-Net curves ``[frames, N_CONTROLS]`` at 100 Hz from features ``[frames, 39]``, chunked."""
+    """U-Net output ``[frames, N_CONTROLS (+ 9 cue logits)]`` at 100 Hz from features ``[frames, 39]``, chunked."""
     T = len(feats)
     chunk_frames, margin = _grid(model, chunk_frames, margin)
-    out = np.empty((T, model.cfg.n_out), np.float32)
+    out = np.empty((T, model.cfg.n_out + model.cfg.n_cues), np.float32)
     x = np.ascontiguousarray(feats, dtype=np.float32)
     for c0 in range(0, T, chunk_frames):
         c1 = min(T, c0 + chunk_frames)
@@ -110,7 +110,7 @@ def predict_stream(blocks: Iterable[np.ndarray], model: UNet1D, chunk_frames: in
     chunk_frames, margin = _grid(model, chunk_frames, margin)
     buf, buf0, n = np.zeros(0, np.float32), 0, 0  # the audio kept: samples buf0 .. n
     energy, f0 = [], 0
-    out = np.zeros((0, model.cfg.n_out), np.float32)  # grown by half when full: no list of chunks to join
+    out = np.zeros((0, model.cfg.n_out + model.cfg.n_cues), np.float32)  # grown by half when full
 
     def run(final: bool) -> None:
         nonlocal buf, buf0, f0, out
@@ -176,15 +176,25 @@ def frame_db(audio: np.ndarray, n_frames: int) -> np.ndarray:
     return _db_of(block_energy(audio), n_frames)
 
 
-def _gate(curves: np.ndarray, db: np.ndarray, gate_db: float, hold_frames: int = 8, out=None) -> np.ndarray:
+def _gate_weight(db: np.ndarray, gate_db: float, hold_frames: int = 8) -> np.ndarray:
+    """Per-frame weight ``[frames]`` 0..1 of the noise gate: 0 where a frame's neighbourhood is quiet."""
     loud = maximum_filter1d((db > gate_db).astype(np.float32), 2 * hold_frames + 1)
-    w = np.clip(gaussian_filter1d(loud, 2.0), 0, 1)[:, None]
-    return np.multiply(curves, w, out=out)
+    return np.clip(gaussian_filter1d(loud, 2.0), 0, 1)
 
 
 def gate(curves: np.ndarray, audio: np.ndarray, gate_db: float = -60.0, hold_frames: int = 8) -> np.ndarray:
     """Noise gate: frames whose neighbourhood (``hold_frames``) is below ``gate_db`` dBFS go to rest."""
-    return _gate(curves, frame_db(audio, len(curves)), gate_db, hold_frames)
+    return curves * _gate_weight(frame_db(audio, len(curves)), gate_db, hold_frames)[:, None]
+
+
+def run_100hz(audio: np.ndarray, model: UNet1D, bf16: bool = False, gate_db: float = -60.0
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+    """What :func:`animate` computes at 100 Hz from a whole ``[samples]`` signal: the gated curves
+    ``[frames, N_CONTROLS]`` and, for a model with a cue head, its mouth shapes ``[frames]`` (else ``None``)."""
+    c = predict(features_streamed(audio), model, bf16=bf16)
+    w = _gate_weight(frame_db(audio, len(c)), gate_db)
+    n = model.cfg.n_out
+    return c[:, :n] * w[:, None], (head_shapes(c[:, n:], w) if model.cfg.n_cues else None)
 
 
 def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = None, fps: float = 30.0,
@@ -192,16 +202,36 @@ def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = Non
             bf16: bool = False, progress: Callable[[float], None] | None = None) -> Curves:
     """Curves at ``fps`` from mono 16 kHz audio: one array ``[samples]``, or consecutive blocks of it
     (:func:`perfcap.speech.audio.stream`: a file of any length in bounded memory). The shipped model by
-    default. Memory beyond one chunk of audio: the curves at 100 Hz and one float per 10 ms."""
+    default. Memory beyond one chunk of audio: the curves at 100 Hz and one float per 10 ms. A model with a
+    cue head also gives its Rhubarb mouth cues, in ``metadata["mouthCues"]`` (what the exports write)."""
     model = model or get_model()
     if isinstance(audio, np.ndarray):
         if len(audio) == 0:
             raise PerfcapError("no audio samples")
         audio = [audio]
     c, energy = predict_stream(audio, model, bf16=bf16, progress=progress)
-    if gate_db is not None and gate_db > -200:
-        c = _gate(c, _db_of(energy, len(c)), gate_db, out=c)  # in place: hours of curves are not copied
-    return postprocess(c, FPS, fps, sharpen, sharpen_width, smooth)
+    n = model.cfg.n_out
+    w = _gate_weight(_db_of(energy, len(c)), gate_db) if gate_db is not None and gate_db > -200 else None
+    curves100 = c[:, :n]
+    if w is not None:
+        np.multiply(curves100, w[:, None], out=curves100)  # in place: hours of curves are not copied
+    curves = postprocess(curves100, FPS, fps, sharpen, sharpen_width, smooth)
+    if model.cfg.n_cues:
+        from perfcap.speech.rules import shapes_to_cues
+
+        shapes = head_shapes(c[:, n:], w)
+        at = np.minimum((np.arange(len(curves.values)) * FPS / fps).round().astype(np.int64), len(shapes) - 1)
+        curves.metadata["mouthCues"] = shapes_to_cues(shapes[at], fps)
+    return curves
+
+
+def head_shapes(logits: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Mouth shapes ``[frames]`` (``<U1``) from a cue head's logits ``[frames, 9]``: the likeliest, and rest
+    (``X``) where the noise gate's ``weight [frames]`` has the face at rest (under one half)."""
+    out = np.array(list(CUE_SHAPES))[np.asarray(logits).argmax(1)]
+    if weight is not None:
+        out[weight < 0.5] = "X"
+    return out
 
 
 def animate_file(path: str | Path, model: UNet1D | None = None, fps: float = 30.0, sharpen: float = 0.0,

@@ -6,7 +6,9 @@
 
 The first step folds pairs of 10 ms frames into channels (``fold`` = 2: ``[B, 78, T/2]``) and the output
 conv unfolds them back (``2 * C`` channels -> ``[B, C, T]``), so the U-Net runs at 50 Hz for half the cost
-while the curves keep the 10 ms grid. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time at each level, so the bottleneck
+while the curves keep the 10 ms grid. A cue head (``n_cues`` = 9) is nine more output channels: the logits of
+Rhubarb's mouth shapes, learned from the reference phones' shapes, so the cues come from the audio and not
+from thresholds on curves the network has smoothed. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time at each level, so the bottleneck
 sees about +-1 s of audio; the skips keep the 10 ms detail. Output: sigmoid, 0..1 per control.
 
 Input normalisation, in the forward pass so every caller (animate, evaluate, train, finetune) gets the same:
@@ -25,11 +27,14 @@ Input normalisation, in the forward pass so every caller (animate, evaluate, tra
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import copy
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from perfcap.speech.controls import CUE_SHAPES
 
 
 @dataclass
@@ -42,6 +47,7 @@ class UNetConfig:
     fold: int = 2
     norm: str = "global"  # "global", "cmvn" or "both"
     norm_window: int = 201  # frames (100 Hz) of the cmvn window
+    n_cues: int = 0  # mouth-shape logits after the curves (``controls.CUE_SHAPES`` order); 0: no cue head
 
 
 # frames within this of the window's loudest frame count as speech for the local mean: 30 dB in the natural
@@ -92,7 +98,7 @@ class UNet1D(nn.Module):
         self.inc = Block(n_feat * cfg.fold, w[0], k)
         self.downs = nn.ModuleList(Block(w[i], w[i + 1], k, cfg.dropout) for i in range(len(w) - 1))
         self.ups = nn.ModuleList(Block(w[i + 1] + w[i], w[i], k, cfg.dropout) for i in range(len(w) - 1))
-        self.out = nn.Conv1d(w[0], cfg.n_out * cfg.fold, 1)
+        self.out = nn.Conv1d(w[0], (cfg.n_out + cfg.n_cues) * cfg.fold, 1)
 
     def normalise(self, feats: torch.Tensor) -> torch.Tensor:
         """Raw features ``[B, T, 39]`` -> the network's input features before the mean/std (see the module doc)."""
@@ -108,7 +114,8 @@ class UNet1D(nn.Module):
         return self.cfg.fold * 2 ** (len(self.cfg.widths) - 1)
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        """``feats`` ``[B, T, 39]`` (raw features) -> curves ``[B, T, n_out]`` in 0..1."""
+        """``feats`` ``[B, T, 39]`` (raw features) -> ``[B, T, n_out + n_cues]``: the curves in 0..1, then
+        (with a cue head) the mouth shapes' logits."""
         T = feats.shape[1]
         B, f = feats.shape[0], self.cfg.fold
         feats = self.normalise(feats)
@@ -130,7 +137,28 @@ class UNet1D(nn.Module):
             x = u(torch.cat([x, skips.pop()], 1))
         y = self.out(x)  # [B, n_out*f, Tp/f] -> unfold [B, n_out, Tp]
         y = y.reshape(B, -1, f, Tp // f).permute(0, 1, 3, 2).reshape(B, -1, Tp)
-        return torch.sigmoid(y)[:, :, :T].transpose(1, 2)
+        n = self.cfg.n_out
+        if self.cfg.n_cues:
+            y = torch.cat([torch.sigmoid(y[:, :n]), y[:, n:]], 1)
+        else:
+            y = torch.sigmoid(y)
+        return y[:, :, :T].transpose(1, 2)
+
+
+def with_cue_head(model: UNet1D, n_cues: int) -> UNet1D:
+    """A copy of ``model`` with a mouth-shape head of ``n_cues`` logits beside its curves: every weight kept
+    (the output convolution's curve channels too, so the curves start as they were), the head's own
+    channels fresh. A model that has one already is copied as it is."""
+    if model.cfg.n_cues == n_cues:
+        return copy.deepcopy(model)
+    new = UNet1D(replace(model.cfg, n_cues=n_cues))
+    sd = {k: v for k, v in model.state_dict().items() if not k.startswith("out.")}
+    new.load_state_dict(sd, strict=False)
+    k = model.cfg.n_out * model.cfg.fold  # channel c * fold + phase: the curves' channels come first
+    with torch.no_grad():
+        new.out.weight[:k] = model.out.weight[:k]
+        new.out.bias[:k] = model.out.bias[:k]
+    return new
 
 
 def save(model: UNet1D, path, extra: dict | None = None, half: bool = True) -> None:
@@ -158,7 +186,7 @@ def load(path, map_location: str = "cpu") -> tuple[UNet1D, dict]:
     ck = load_checkpoint(p, what)
     cfg = config_from(UNetConfig, ck.get("config"), p, what)
     if cfg.norm not in ("global", "cmvn", "both") or not 0 <= cfg.dropout < 1 or min(cfg.widths) < 1 \
-            or cfg.kernel < 1 or cfg.fold < 1 or cfg.norm_window < 1:
+            or cfg.kernel < 1 or cfg.fold < 1 or cfg.norm_window < 1 or cfg.n_cues not in (0, len(CUE_SHAPES)):
         raise PerfcapError(f"{p}: not {what} (config out of range: {cfg})")
     extra = ck.get("extra", {})
     if not isinstance(extra, dict):

@@ -20,7 +20,7 @@ from perfcap.anim.io import atomic_path
 from perfcap.face.ict import RANGES, FaceModel
 from perfcap.errors import PerfcapError
 from perfcap.speech.features import SR
-from perfcap.speech.rules import mouth_shapes
+from perfcap.speech.rules import cue_frames, mouth_shapes
 
 PLOT = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthSmile_L", "mouthPress_L", "mouthRollLower"]
 
@@ -90,7 +90,8 @@ def render(audio_path, audio: np.ndarray, curves: Curves, out, size: int = 360) 
     x0, x1 = 0.07 * pw, 0.97 * pw
     W, H = size + pw, size
     W += W % 2
-    shapes = mouth_shapes(curves.values)
+    cues = curves.metadata.get("mouthCues")  # a cue head's, else read off the curves
+    shapes = cue_frames(cues, len(curves.values), curves.fps) if cues else mouth_shapes(curves.values)
     with tempfile.TemporaryDirectory() as td, atomic_path(out, inputs=[audio_path]) as tmp:
         wav = Path(td) / "a.wav"
         sf.write(str(wav), audio, SR)

@@ -254,6 +254,15 @@ def shapes_to_cues(shapes: np.ndarray, fps: float, min_frames: int = 2) -> list[
     return [{"start": round(a / fps, 3), "end": round(b / fps, 3), "value": s} for a, b, s in merged]
 
 
+def cue_frames(cues: list[dict], n_frames: int, fps: float) -> np.ndarray:
+    """Cues (:func:`mouth_cues`) back to one shape letter per frame ``[n_frames]`` at ``fps`` (``X`` where
+    no cue covers a frame)."""
+    out = np.full(n_frames, "X", "<U1")
+    for c in cues:
+        out[int(round(c["start"] * fps)):int(round(c["end"] * fps))] = c["value"]
+    return out
+
+
 def mouth_cues_from_phones(phones: list[Phone], values: np.ndarray, fps: float, min_frames: int = 2) -> list[dict]:
     """Cues from curves, with ``H`` where a lateral (l) lasts longer than 80 ms (Rhubarb's extended shape)."""
     shapes = mouth_shapes(values)

@@ -36,10 +36,12 @@ from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 from perfcap.anim.io import atomic_path, write_text_atomic
 from perfcap.errors import PerfcapError, no_such
 from perfcap.speech import data as data_mod
-from perfcap.speech.controls import CONTROLS, INDEX, N_CONTROLS, lip_aperture
-from perfcap.speech.evaluate import closure_counts, kind_of, pearson, phones_of
+from perfcap.speech.controls import CONTROLS, CUE_SHAPES, INDEX, N_CONTROLS, lip_aperture
+from perfcap.speech.evaluate import closure_counts, kind_of, pearson, phones_of, reference_shapes
 from perfcap.speech.features import FPS, HOP, N_FEATURES, SR, mfcc
-from perfcap.speech.model import UNet1D, UNetConfig, save
+from perfcap.speech.model import UNet1D, UNetConfig, load, save, with_cue_head
+
+REST = CUE_SHAPES.index("X")
 
 
 @dataclass
@@ -68,6 +70,9 @@ class TrainConfig:
     p_mic: float = 0.5
     p_band: float = 0.3
     snr_db: tuple[float, float] = (0.0, 30.0)
+    init: str = ""  # start from this model file (its weights and normalisation) instead of a fresh one
+    cue_head: bool = False  # learn Rhubarb's mouth shapes beside the curves (see model.with_cue_head)
+    cue_weight: float = 0.05  # the cue head's cross-entropy, against the curves' loss
     extra: dict = field(default_factory=dict)
 
 
@@ -157,9 +162,12 @@ def augment(audio: np.ndarray, rng: np.random.Generator, cfg: TrainConfig,
     return x.astype(np.float32)
 
 
-def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A random crop of ``n_frames`` output frames at ``speed`` (>1 faster): audio ``[(n_frames-1)*160]``
-    and re-timed curves ``[n_frames, N_CONTROLS]``. Short utterances are padded with silence (rest)."""
+def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A random crop of ``n_frames`` output frames at ``speed`` (>1 faster): audio ``[(n_frames-1)*160]``,
+    re-timed curves ``[n_frames, N_CONTROLS]`` and, when the utterance has them (``utt["shapes"]``, indices
+    into ``CUE_SHAPES``), its mouth shapes ``[n_frames]`` (the nearest source frame's). Short utterances are
+    padded with silence (rest)."""
     a = utt["audio"].astype(np.float32) / 32768.0
     c = utt["curves"].astype(np.float32)
     n_src = int(math.ceil(n_frames * speed)) + 2  # source frames needed
@@ -180,7 +188,11 @@ def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator) -> tu
     fr = sp - i0
     out = (1 - fr) * a[i0] + fr * a[i0 + 1]
     out[~valid] = 0.0
-    return out.astype(np.float32), curves.astype(np.float32)
+    shapes = None
+    if "shapes" in utt:
+        shapes = utt["shapes"][np.clip(np.round(src_t).astype(int), 0, len(c) - 1)]
+        shapes[(src_t < 0) | (src_t > len(c) - 1)] = REST
+    return out.astype(np.float32), curves.astype(np.float32), shapes
 
 
 def group_of(meta: dict) -> str:
@@ -206,6 +218,9 @@ def join_short(utts: list[dict], min_frames: int = 300) -> list[dict]:
             c = np.concatenate([u["curves"][: len(u["audio"]) // HOP] for u in run])
             c = np.concatenate([c, c[-1:]])  # frames = samples // HOP + 1
             out.append({"audio": a, "curves": c, "meta": {**run[0]["meta"], "joined": len(run)}})
+            if "shapes" in run[0]:
+                sh = np.concatenate([u["shapes"][: len(u["audio"]) // HOP] for u in run])
+                out[-1]["shapes"] = np.concatenate([sh, sh[-1:]])
         run.clear()
 
     for u in utts:
@@ -233,21 +248,30 @@ def draw_weights(utts: list[dict], real_share: float) -> np.ndarray:
 
 def make_batch(utts: list[dict], cfg: TrainConfig, rng: np.random.Generator, aug: bool = True,
                p: np.ndarray | None = None):
-    """Features ``[batch, frames, 39]`` and targets ``[batch, frames, N_CONTROLS]`` of random crops."""
+    """Features ``[batch, frames, 39]``, targets ``[batch, frames, N_CONTROLS]`` and mouth shapes
+    ``[batch, frames]`` (int64, ``None`` when the utterances have none) of random crops."""
     n_frames = int(cfg.crop_s * FPS)
-    feats, targets = [], []
+    feats, targets, shapes = [], [], []
     idx = rng.choice(len(utts), cfg.batch, p=p)
     babble = [utts[int(i)]["audio"] for i in rng.integers(0, len(utts), 6)] if aug else None
     for i in idx:
         u = utts[int(i)]
         speed = rng.uniform(0.8, 1.25) if aug and rng.random() < cfg.p_speed else 1.0
-        a, c = crop(u, n_frames, speed, rng)
+        a, c, sh = crop(u, n_frames, speed, rng)
         if aug:
             a = augment(a, rng, cfg, babble)
-        f = mfcc(a)[:n_frames]
-        feats.append(f)
+        feats.append(mfcc(a)[:n_frames])
         targets.append(c)
-    return torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(targets))
+        shapes.append(sh)
+    sh = torch.from_numpy(np.stack(shapes).astype(np.int64)) if shapes[0] is not None else None
+    return torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(targets)), sh
+
+
+def shape_targets(u: dict) -> np.ndarray:
+    """The reference mouth shapes of an utterance ``[frames]`` (indices into ``CUE_SHAPES``): the rules
+    curves' shapes with ``H`` from the phones, as :func:`perfcap.speech.evaluate.reference_shapes` scores."""
+    sh = reference_shapes(u["curves"].astype(np.float32), phones_of(u["meta"]))
+    return (sh[:, None] == np.array(list(CUE_SHAPES))[None]).argmax(1).astype(np.int8)
 
 
 # ------------------------------------------------------------------------------------- loss, metrics
@@ -286,8 +310,9 @@ def val_key(meta: dict) -> str:
 
 @torch.no_grad()
 def quick_eval(model: UNet1D, val: list[dict], max_utts: int = 120) -> dict:
-    """Per validation group (:func:`val_key`): jawOpen r, mean r over the controls the rules drive, and the
-    bilabial closures shut, on up to ``max_utts // 3`` held-out utterances of each group."""
+    """Per validation group (:func:`val_key`): jawOpen r, mean r over the controls the rules drive, the
+    bilabial closures shut and (with a cue head) its mouth-shape frame accuracy, on up to ``max_utts // 3``
+    held-out utterances of each group."""
     model.eval()
     res: dict[str, list] = {}
     per_key: dict[str, int] = {}
@@ -297,28 +322,36 @@ def quick_eval(model: UNet1D, val: list[dict], max_utts: int = 120) -> dict:
         if per_key[key] > max_utts // 3:
             continue
         f = torch.from_numpy(mfcc(u["audio"].astype(np.float32) / 32768.0))[None]
-        p = model(f)[0].numpy()
-        t = u["curves"].astype(np.float32)
+        y = model(f)[0].numpy()
+        p, t = y[:, :N_CONTROLS], u["curves"].astype(np.float32)
         n = min(len(p), len(t))
-        res.setdefault(key, []).append((p[:n], t[:n], closure_counts(p[:n], phones_of(u["meta"]))))
+        hits = -1
+        if model.cfg.n_cues:
+            hits = int((y[:n, N_CONTROLS:].argmax(1) == shape_targets(u)[:n]).sum())
+        res.setdefault(key, []).append((p[:n], t[:n], closure_counts(p[:n], phones_of(u["meta"])), hits))
     out = {}
     for key, items in res.items():
-        P = np.concatenate([p for p, _, _ in items])
-        T = np.concatenate([t for _, t, _ in items])
+        P = np.concatenate([p for p, _, _, _ in items])
+        T = np.concatenate([t for _, t, _, _ in items])
         driven = [i for i in range(N_CONTROLS) if T[:, i].std() > 0.01]
-        shut, total = (sum(c[k] for _, _, c in items) for k in (0, 1))
+        shut, total = (sum(c[k] for _, _, c, _ in items) for k in (0, 1))
         out[key] = {"jawOpen_r": round(pearson(P[:, INDEX["jawOpen"]], T[:, INDEX["jawOpen"]]), 4),
                     "driven_r": round(float(np.mean([pearson(P[:, i], T[:, i]) for i in driven])), 4),
                     "closures": round(shut / total, 4) if total else None,
                     "mae": round(float(np.abs(P - T).mean()), 4)}
+        if model.cfg.n_cues:
+            out[key]["cues"] = round(sum(h for _, _, _, h in items) / len(P), 4)
     model.train()
     return out
 
 
 def val_score(ev: dict) -> float:
-    """Checkpoint choice: mean over groups of (jawOpen r + mean driven r + closures shut) / 3."""
-    return float(np.mean([(v["jawOpen_r"] + v["driven_r"] + (v["closures"] if v["closures"] is not None
-                                                               else v["driven_r"])) / 3 for v in ev.values()]))
+    """Checkpoint choice: mean over groups of the mean of jawOpen r, mean driven r, closures shut (driven r
+    where a group has none) and, with a cue head, its mouth-shape accuracy."""
+    def group(v: dict) -> float:
+        parts = [v["jawOpen_r"], v["driven_r"], v["closures"] if v["closures"] is not None else v["driven_r"]]
+        return float(np.mean(parts + ([v["cues"]] if "cues" in v else [])))
+    return float(np.mean([group(v) for v in ev.values()]))
 
 
 # ------------------------------------------------------------------------------------- the loop
@@ -339,16 +372,22 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
           val_utts: list[dict] | None = None, init: UNet1D | None = None) -> Path:
     """Train; returns the path of the best checkpoint (``out/best.pt``).
 
-    By default the utterances are ``cfg.data``'s train and val splits and the model starts fresh; fine-tuning
-    passes its own utterances and ``init`` (a loaded model, whose normalisation is kept).
+    By default the utterances are ``cfg.data``'s train and val splits and the model starts fresh (or from
+    the model file ``cfg.init``); fine-tuning passes its own utterances and ``init`` (a loaded model, whose
+    normalisation is kept). ``cfg.cue_head``: a mouth-shape head is added (:func:`with_cue_head`) and trained
+    on the reference phones' shapes.
     """
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_utts = join_short(train_utts if train_utts is not None else data_mod.load_split(cfg.data, "train"))
+    train_utts = train_utts if train_utts is not None else data_mod.load_split(cfg.data, "train")
     val_utts = val_utts if val_utts is not None else data_mod.load_split(cfg.data, "val")
+    if cfg.cue_head:  # before joining: each utterance's shapes need its own phones
+        for u in train_utts + val_utts:
+            u["shapes"] = shape_targets(u)
+    train_utts = join_short(train_utts)
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
     # interleave val groups so a subset covers all of them
@@ -357,7 +396,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     p_draw = draw_weights(train_utts, cfg.real_share)
     scale = control_scale([train_utts[i] for i in rs.permutation(len(train_utts))])
 
+    if init is None and cfg.init:
+        init = load(cfg.init)[0]
     model = init if init is not None else new_model(cfg, train_utts, rng)
+    if cfg.cue_head:
+        model = with_cue_head(model, len(CUE_SHAPES))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best, history = 0, -1.0, []
     ck_path = out / "ckpt.pt"
@@ -387,10 +430,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     while step < cfg.steps:
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
-        x, y = make_batch(train_utts, cfg, rng, aug=cfg.aug, p=p_draw)
+        x, y, sh = make_batch(train_utts, cfg, rng, aug=cfg.aug, p=p_draw)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred = model(x)
-        loss = loss_fn(pred.float(), y, scale, cfg.loss)
+            pred = model(x).float()
+        loss = loss_fn(pred[..., :N_CONTROLS], y, scale, cfg.loss)
+        if sh is not None:
+            loss = loss + cfg.cue_weight * torch.nn.functional.cross_entropy(
+                pred[..., N_CONTROLS:].reshape(-1, len(CUE_SHAPES)), sh.reshape(-1))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
