@@ -15,7 +15,9 @@ Loss (:func:`loss_fn`): each control's error divided by that control's spread in
 control that is small most of the time weighs as much as ``jawOpen``; squared error (whose optimum is the mean)
 beside L1 (whose optimum is the median: 0 for a control that is 0 most of the time, which is how the first
 model lost ``mouthClose``, ``mouthPress`` and ``mouthRoll``); the lip aperture's own error, weighted up on the
-frames where the rules shut the lips; frame-to-frame velocity.
+frames where the rules shut the lips; frame-to-frame velocity. With a cue head (``cue_head``, or a starting
+model that has one): the cross-entropy of its mouth shapes against the reference's (:func:`shape_targets`),
+weighted ``cue_weight``.
 
 Checkpoints (model, optimiser, step, RNG) every ``ckpt_every`` steps to ``out/ckpt.pt``; ``resume=True``
 continues from it. The best validation score (:func:`val_score`) is kept as ``out/best.pt``.
@@ -384,7 +386,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     out.mkdir(parents=True, exist_ok=True)
     train_utts = train_utts if train_utts is not None else data_mod.load_split(cfg.data, "train")
     val_utts = val_utts if val_utts is not None else data_mod.load_split(cfg.data, "val")
-    if cfg.cue_head:  # before joining: each utterance's shapes need its own phones
+    if init is None and cfg.init:
+        init = load(cfg.init)[0]
+    cues = cfg.cue_head or (init is not None and init.cfg.n_cues > 0)  # a head, once there, keeps learning
+    if cues:  # before joining: each utterance's shapes need its own phones
         for u in train_utts + val_utts:
             u["shapes"] = shape_targets(u)
     train_utts = join_short(train_utts)
@@ -396,10 +401,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     p_draw = draw_weights(train_utts, cfg.real_share)
     scale = control_scale([train_utts[i] for i in rs.permutation(len(train_utts))])
 
-    if init is None and cfg.init:
-        init = load(cfg.init)[0]
     model = init if init is not None else new_model(cfg, train_utts, rng)
-    if cfg.cue_head:
+    if cues:
         model = with_cue_head(model, len(CUE_SHAPES))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best, history = 0, -1.0, []
