@@ -50,7 +50,7 @@ def test_animate_writes_the_heads_cues(tmp_path):
 
 def test_shape_targets_follow_the_crop(tmp_path):
     """The shapes of a crop are re-timed with its curves (speed change) and rest outside the utterance."""
-    st = data.generate(tmp_path / "d", n_train=2, n_val_per_voice=1, shard_size=2, progress=False)
+    st = data.generate(tmp_path / "d", n_train=2, n_val_per_voice=1, shard_size=2, progress=False, n_vocal=0)
     assert st["train"] == 2
     u = data.load_split(tmp_path / "d", "train")[0]
     u["shapes"] = shape_targets(u)

@@ -10,9 +10,12 @@ from perfcap.speech.train import TrainConfig, crop, train
 
 
 def test_generate_train_resume(tmp_path):
-    st = data.generate(tmp_path / "d", n_train=6, n_val_per_voice=1, shard_size=3, progress=False)
-    assert st == {"train": 6, "val": len(data.voices("val")), "test": len(data.voices("test"))}
+    st = data.generate(tmp_path / "d", n_train=6, n_val_per_voice=1, shard_size=3, progress=False, n_vocal=5)
+    assert st == {"train": 6, "val": len(data.voices("val")), "test": len(data.voices("test")), "vocal": 5}
     tr, va = data.load_split(tmp_path / "d", "train"), data.load_split(tmp_path / "d", "val")
+    vocal = [u for u in tr if u["meta"]["engine"] == "vocal"]
+    assert len(vocal) == 5 and not any(u["meta"]["engine"] == "vocal" for u in va)
+    tr = [u for u in tr if u["meta"]["engine"] != "vocal"]
     held = {u["meta"]["voice"] for u in va}
     assert not held & {u["meta"]["voice"] for u in tr}
     assert {u["meta"]["language"] for u in va} == {"en", "es", "pt"}
@@ -46,3 +49,22 @@ def test_speed_crop_retimes_curves():
             on_c = np.flatnonzero(cu[:, 0] > 0.5)
             if len(on_a) and len(on_c):
                 assert abs(on_a.mean() - on_c.mean()) <= 1.5
+
+
+def test_vocalization_opens_the_jaw_with_its_loudness():
+    """A held open vowel (MBROLA, no words): the target jaw follows the loudness, rest where it is quiet."""
+    import random
+
+    from perfcap.speech.controls import INDEX
+
+    rng = random.Random(3)
+    for _ in range(6):
+        u = data.vocalization(rng)
+        assert len(u.curves) == len(u.audio) // 160 + 1
+        frames = np.abs(u.audio[: (len(u.audio) // 160) * 160]).reshape(-1, 160).max(1)
+        jaw = u.curves[: len(frames), INDEX["jawOpen"]]
+        near = np.maximum.reduce([frames, np.r_[frames[1:], 0], np.r_[0, frames[:-1]]])  # frame k's +-10 ms
+        quiet = near < 0.02 * frames.max()
+        assert jaw[quiet].max(initial=0) < 0.05  # the mouth rests in the silence around it
+        if u.meta["params"]["vowel"] in ("A", "{", "V"):  # open vowels open the jaw where they are loud
+            assert jaw[frames > 0.5 * frames.max()].mean() > 0.3

@@ -170,6 +170,54 @@ def synth_utterance(language: str, engine: str, voice: str, text: str, rng: rand
     return Utterance(a.astype(np.float32), curves, meta)
 
 
+# Non-speech vocalizations (screams, shouts, grunts, held vowels): MBROLA renders one vowel from a .pho we
+# write (any length, any pitch contour). The training voices only; SAMPA vowels both have.
+VOCAL_VOICES = ("us1", "us3")
+VOCAL_VOWELS = ("A", "A", "{", "V", "O", "E", "i", "u")  # open ones twice as often: screams and shouts
+
+
+def vocalization(rng: random.Random, voice: str | None = None) -> Utterance:
+    """A held vowel with no words: 0.25-2.5 s, pitch gliding anywhere in 70-650 Hz (a grunt to a scream),
+    loudness in one to three swells. The target is the rules' shape of that vowel scaled by the sound's
+    loudness (full at >= half the loudest frame's RMS, rest in the quiet): what the talk says the model must
+    do where phonetic transcription fails, open the jaw with the voice."""
+    voice = voice or rng.choice(VOCAL_VOICES)
+    vowel, dur = rng.choice(VOCAL_VOWELS), rng.uniform(0.25, 2.5)
+    f0 = [min(650.0, max(70.0, rng.uniform(70, 320) * rng.uniform(0.6, 2.2) ** (k / 2))) for k in range(3)]
+    pre, post = rng.uniform(0.05, 0.4), rng.uniform(0.05, 0.4)
+    a, sr = ph.mbrola_render(f"_ {pre * 1000:.0f}\n{vowel} {dur * 1000:.0f} 0 {f0[0]:.0f} 50 {f0[1]:.0f} 100 "
+                             f"{f0[2]:.0f}\n_ {post * 1000:.0f}\n", voice)
+    a = audio_mod.resample(a, sr, SR)
+    t = np.arange(len(a)) / SR
+    env = np.zeros(len(a))
+    for _ in range(rng.choice([1, 1, 2, 3])):
+        c, w = pre + rng.uniform(0.1, 0.9) * dur, rng.uniform(0.1, 0.6) * dur
+        env = np.maximum(env, np.exp(-0.5 * ((t - c) / w) ** 2))
+    env *= (t > pre) & (t < pre + dur)
+    a = a * env
+    a = (a / (np.abs(a).max() + 1e-9) * rng.uniform(0.3, 0.95)).astype(np.float32)
+    phones = [ph.Phone(0.0, pre, "sil"), ph.Phone(pre, pre + dur, ph.pho_symbol_to_ipa(vowel, "en")),
+              ph.Phone(pre + dur, len(a) / SR, "sil")]
+    curves = target_curves(phones, len(a))
+    # loudness of the sound itself, each frame's 20 ms RMS against the loudest frame's
+    rms = np.sqrt(np.convolve(a.astype(np.float64) ** 2, np.ones(2 * HOP) / (2 * HOP), "same")[::HOP])
+    rms = np.pad(rms, (0, max(0, len(curves) - len(rms))))[: len(curves)]  # frames = samples // HOP + 1
+    curves *= np.clip(rms / (0.5 * rms.max() + 1e-12), 0, 1)[:, None]
+    meta = {"language": "en", "engine": "vocal", "voice": voice, "text": "", "duration": round(len(a) / SR, 3),
+            "params": {"vowel": vowel, "f0": [round(f) for f in f0]}, "phones": [p.to_dict() for p in phones]}
+    return Utterance(a, curves.astype(np.float32), meta)
+
+
+def generate_vocal(out: str | Path, n: int = 600, seed: int = 0) -> int:
+    """Training vocalizations (:func:`vocalization`), ``n`` of them, as ``train/shard_vocal_0000.npz``
+    (kept if there); returns ``n``."""
+    path = Path(out) / "train" / "shard_vocal_0000.npz"
+    if not path.exists():
+        rng = random.Random(seed + 7)
+        write_shard(path, [vocalization(rng) for _ in range(n)])
+    return n
+
+
 def write_packed(path: Path, audio: list[np.ndarray], curves: list[np.ndarray], meta: list) -> None:
     """One ``.npz`` of utterances: int16 audio ``[samples]`` and float16 curves ``[frames, C]`` each packed
     end to end with their offsets, and ``meta`` as JSON. Written atomically: the partial file's name starts
@@ -190,10 +238,11 @@ def write_shard(path: Path, utts: list[Utterance]) -> None:
 
 
 def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, shard_size: int = 200,
-             seed: int = 0, progress: bool = True) -> dict:
+             seed: int = 0, progress: bool = True, n_vocal: int = 600) -> dict:
     """Generate (or complete) the cached training and validation sets in ``out``; returns counts.
 
-    Sentences are split between train and val (disjoint); each utterance is 1..3 sentences.
+    Sentences are split between train and val (disjoint); each utterance is 1..3 sentences. Training also
+    gets ``n_vocal`` vocalizations (:func:`generate_vocal`; 0: none).
     """
     from tqdm import tqdm
 
@@ -245,6 +294,8 @@ def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, sh
             done += m
         bar.close()
         stats[split] = done
+    if n_vocal > 0:
+        stats["vocal"] = generate_vocal(out, n_vocal, seed)
     return stats
 
 

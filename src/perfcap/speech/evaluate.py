@@ -41,7 +41,7 @@ PEAK_FLOOR = 0.05  # vowel peak aperture floor; a mouth whose peak stays under i
 DRIVEN_STD = 0.01  # a control is "driven" in a group when its reference std exceeds this
 BILABIAL = ("bilabial", "nasal_bilabial")
 VOWELS = frozenset(set(rules.TARGETS) - set(rules.DOMINANCE) | {"ə"})  # viseme classes that are vowels
-KINDS = {"espeak": "synthetic", "mbrola": "synthetic", "piper": "neural_tts",
+KINDS = {"espeak": "synthetic", "mbrola": "synthetic", "vocal": "synthetic", "piper": "neural_tts",
          "fsdd": "real", "librispeech": "real", "recording": "real"}
 READ_SPEECH = ("librispeech", "recording")  # real read speech: the "real_read" group (a subset of "real")
 SPLITS = ("val", "test")

@@ -292,6 +292,25 @@ def parse_pho(text: str, language: str = "") -> list[Phone]:
     return merge_silences(phones)
 
 
+def mbrola_render(pho: str, voice: str, tempo: float = 1.0, pitch: float = 1.0) -> tuple[np.ndarray, int]:
+    """Render a ``.pho`` text (``phoneme ms [pos% Hz]...`` lines) with an MBROLA voice: ``(audio [samples]
+    float32, sample_rate)``. ``tempo`` > 1 is slower, ``pitch`` multiplies f0."""
+    import soundfile as sf
+
+    vp = mbrola_voice_path(voice)
+    if vp is None or shutil.which("mbrola") is None:
+        raise PerfcapError(f"MBROLA voice {voice!r} not installed (run scripts/setup.sh)")
+    with tempfile.TemporaryDirectory() as td:
+        pf, wf = os.path.join(td, "x.pho"), os.path.join(td, "x.wav")
+        Path(pf).write_text(pho)
+        r = subprocess.run(["mbrola", "-e", "-t", str(tempo), "-f", str(pitch), str(vp), pf, wf],
+                           capture_output=True, text=True, timeout=60)
+        if r.returncode != 0 or not os.path.exists(wf):
+            raise PerfcapError(f"mbrola failed for voice {voice}: {r.stderr.strip()[:200]}")
+        audio, sr = sf.read(wf, dtype="float32")
+    return audio, sr
+
+
 def mbrola_synth(
     text: str, voice: str = "us1", tempo: float = 1.0, pitch: float = 1.0, rate_wpm: int = 160
 ) -> tuple[np.ndarray, int, list[Phone]]:
@@ -300,10 +319,7 @@ def mbrola_synth(
     ``tempo`` > 1 is slower (mbrola ``-t``, durations scale by it); ``pitch`` multiplies f0 (``-f``).
     Returns ``(audio [samples] float32, sample_rate, phones)`` with exact durations.
     """
-    import soundfile as sf
-
-    vp = mbrola_voice_path(voice)
-    if vp is None or shutil.which("mbrola") is None:
+    if mbrola_voice_path(voice) is None or shutil.which("mbrola") is None:
         raise PerfcapError(f"MBROLA voice {voice!r} not installed (run scripts/setup.sh)")
     pho = subprocess.run(
         ["espeak-ng", "-v", f"mb-{voice}", "-q", "--pho", "-s", str(rate_wpm), text],
@@ -313,14 +329,7 @@ def mbrola_synth(
     pho = re.sub(r"^(\S+)/(\s)", r"\1\2", pho, flags=re.M)
     if not pho.strip():
         raise PerfcapError(f"espeak-ng produced no phonemes for MBROLA voice {voice!r}")
-    with tempfile.TemporaryDirectory() as td:
-        pf, wf = os.path.join(td, "x.pho"), os.path.join(td, "x.wav")
-        Path(pf).write_text(pho)
-        r = subprocess.run(["mbrola", "-e", "-t", str(tempo), "-f", str(pitch), str(vp), pf, wf],
-                           capture_output=True, text=True, timeout=60)
-        if r.returncode != 0 or not os.path.exists(wf):
-            raise PerfcapError(f"mbrola failed for voice {voice}: {r.stderr.strip()[:200]}")
-        audio, sr = sf.read(wf, dtype="float32")
+    audio, sr = mbrola_render(pho, voice, tempo, pitch)
     phones = parse_pho(pho, "en" if voice.startswith(("us", "en")) else "")
     for p in phones:
         p.start *= tempo
