@@ -1,5 +1,6 @@
-"""Speech stage speed and memory: the full `animate` pipeline (decode, resample, MFCC, U-Net, gate,
-resample to 30 fps, JSON export) on a long file. Prints numbers; no assertions.
+"""Speech stage speed and memory: the path `perfcap speech animate` runs (`infer.animate_file`: the file
+decoded, resampled, MFCC'd and run through the U-Net block by block, gate, resample to 30 fps; then the
+JSON export) on a long file. Prints numbers; no assertions.
 
     .venv/bin/python benchmarks/speech_benchmark.py [--minutes 60] [--threads 1 2] [--rate 44100]
 
@@ -30,15 +31,13 @@ torch.set_num_threads(int(sys.argv[2]))
 from perfcap.speech import audio, infer, export
 ru0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
-x = audio.load(sys.argv[1])
-t1 = time.perf_counter()
-c = infer.animate(x, fps=30)
-t2 = time.perf_counter()
+c = infer.animate_file(sys.argv[1], fps=30)
+t1 = t2 = time.perf_counter()
 export.write(c, sys.argv[3])
 t3 = time.perf_counter()
 ru1 = resource.getrusage(resource.RUSAGE_SELF)
 cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-print(json.dumps({"cpu_s": cpu, "audio_s": len(x) / 16000, "load_s": t1 - t0, "animate_s": t2 - t1, "export_s": t3 - t2,
+print(json.dumps({"cpu_s": cpu, "audio_s": c.duration, "animate_s": t2 - t0, "export_s": t3 - t2,
                   "total_s": t3 - t0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -85,7 +84,7 @@ def main() -> None:
                 continue
             m = json.loads(r.stdout.strip().splitlines()[-1])
             print(f"threads={th}: wall {m['total_s']:.2f} s = {m['audio_s'] / m['total_s']:.0f}x real time "
-                  f"(load {m['load_s']:.2f} s, animate {m['animate_s']:.2f} s, export {m['export_s']:.2f} s); "
+                  f"(streamed decode + animate {m['animate_s']:.2f} s, export {m['export_s']:.2f} s); "
                   f"CPU time {m['cpu_s']:.2f} s = {m['audio_s'] / m['cpu_s']:.0f}x real time per core; "
                   f"peak RSS {m['peak_rss_mb']:.0f} MB; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
 

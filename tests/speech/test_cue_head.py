@@ -14,13 +14,16 @@ from perfcap.speech.train import TrainConfig, crop, shape_targets, train
 
 
 def test_adding_a_head_keeps_the_curves(tmp_path):
-    base = infer.load_model()
+    shipped = infer.load_model()
+    base = with_cue_head(shipped, 0).eval()  # the same curves, no head
     head = with_cue_head(base, len(CUE_SHAPES)).eval()
     x = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 400, 39)).astype(np.float32))
     with torch.no_grad():
         a, b = base(x), head(x)
     assert b.shape == (1, 400, N_CONTROLS + len(CUE_SHAPES))
     torch.testing.assert_close(b[..., :N_CONTROLS], a)
+    with torch.no_grad():
+        torch.testing.assert_close(shipped.eval()(x)[..., :N_CONTROLS], a)
     save(head, tmp_path / "h.pt")
     again, _ = load(tmp_path / "h.pt")
     assert again.cfg.n_cues == len(CUE_SHAPES)
@@ -28,7 +31,7 @@ def test_adding_a_head_keeps_the_curves(tmp_path):
 
 def test_animate_writes_the_heads_cues(tmp_path):
     """A head that always says D: D wherever the gate lets speech through, X in the silence around it."""
-    model = with_cue_head(infer.load_model(), len(CUE_SHAPES)).eval()
+    model = with_cue_head(with_cue_head(infer.load_model(), 0), len(CUE_SHAPES)).eval()
     with torch.no_grad():
         bias = model.out.bias.view(-1, model.cfg.fold)  # channel c * fold + phase
         bias[N_CONTROLS:] = -20.0

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from perfcap.speech import audio, infer, phonemes, rules
-from perfcap.speech.controls import INDEX, lip_aperture
+from perfcap.speech.controls import INDEX, N_CONTROLS, lip_aperture
 from perfcap.speech.model import UNet1D, UNetConfig
 from perfcap.speech.evaluate import pearson
 from perfcap.testing.crafted import Payload
@@ -74,7 +74,7 @@ def _heldout(text, voice):
     a, sr, ph = phonemes.espeak_synth(text, voice, rate=160)
     a = audio.resample(a, sr)
     ref = rules.curves_from_phones(ph, 100.0, (len(a) // 160 + 1) / 100.0)
-    pred = infer.predict(infer.features_streamed(a), infer.get_model())
+    pred = infer.predict(infer.features_streamed(a), infer.get_model())[:, :N_CONTROLS]  # curves, not cue logits
     return pred, ref
 
 
@@ -99,7 +99,7 @@ def test_lips_shut_on_bilabials_of_heldout_voices():
                         ("Pedro bebe um copo de limonada com a mãe.", "pt-br+m3")):
         a, sr, ph = phonemes.espeak_synth(text, voice, rate=160)
         a = audio.resample(a, sr)
-        pred = infer.gate(infer.predict(infer.features_streamed(a), infer.get_model()), a)
+        pred = infer.gate(infer.predict(infer.features_streamed(a), infer.get_model())[:, :N_CONTROLS], a)
         k, n = closure_counts(pred, ph)
         shut, total = shut + k, total + n
     assert total >= 15 and shut / total >= 0.75, (shut, total)

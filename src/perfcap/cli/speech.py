@@ -243,8 +243,9 @@ def register(subparsers) -> None:
     p.add_argument("--n-train", type=int, default=3000, help="synthetic training utterances")
     p.add_argument("--n-val-per-voice", type=int, default=40, help="synthetic validation and test utterances per voice")
     p.add_argument("--seed", type=int, default=0, help="text, voice and prosody draws")
-    p.add_argument("--n-vocal", type=int, default=600,
-                   help="training vocalizations: held vowels from a grunt to a scream (0: none)")
+    p.add_argument("--n-vocal", type=int, default=0,
+                   help="training vocalizations, held vowels from a grunt to a scream (the shipped model has none; "
+                        "see its card)")
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
                    help="also the real voices: FSDD (aligned), the Piper neural voice, the real test clips")
     p.add_argument("--n-piper-train", type=int, default=600, help="Piper utterances for training")

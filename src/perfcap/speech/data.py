@@ -238,7 +238,7 @@ def write_shard(path: Path, utts: list[Utterance]) -> None:
 
 
 def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, shard_size: int = 200,
-             seed: int = 0, progress: bool = True, n_vocal: int = 600) -> dict:
+             seed: int = 0, progress: bool = True, n_vocal: int = 0) -> dict:
     """Generate (or complete) the cached training and validation sets in ``out``; returns counts.
 
     Sentences are split between train and val (disjoint); each utterance is 1..3 sentences. Training also

@@ -435,7 +435,7 @@ def bf16_check(utts: list[dict], model, n: int = 40) -> dict:
         t2 = time.perf_counter()
         t32 += t1 - t0
         t16 += t2 - t1
-        diffs.append(np.abs(p32 - p16))
+        diffs.append(np.abs(p32 - p16)[:, :model.cfg.n_out])  # the curves (a cue head's logits are no curve)
     d = np.concatenate(diffs)
     return {"utterances": len(sub), "mean_abs_diff": round(float(d.mean()), 5), "max_abs_diff": _num(d.max()),
             "fp32_s": round(t32, 3), "bf16_s": round(t16, 3)}

@@ -85,7 +85,8 @@ def _grid(model: UNet1D, chunk_frames: int, margin: int) -> tuple[int, int]:
 @torch.no_grad()
 def predict(feats: np.ndarray, model: UNet1D, chunk_frames: int = 6000, margin: int = 256,
             bf16: bool = False) -> np.ndarray:
-    """U-Net output ``[frames, N_CONTROLS (+ 9 cue logits)]`` at 100 Hz from features ``[frames, 39]``, chunked."""
+    """The U-Net's output at 100 Hz from features ``[frames, 39]``, chunked: ``[frames, n_out + n_cues]``, the
+    curves ``[:, :N_CONTROLS]`` then a cue head's logits."""
     T = len(feats)
     chunk_frames, margin = _grid(model, chunk_frames, margin)
     out = np.empty((T, model.cfg.n_out + model.cfg.n_cues), np.float32)
@@ -104,8 +105,8 @@ def predict_stream(blocks: Iterable[np.ndarray], model: UNet1D, chunk_frames: in
     """:func:`predict` of :func:`features_streamed`, from consecutive blocks of 16 kHz audio ``[samples]``,
     holding only one chunk of audio and its features at a time; the same curves, frame for frame.
 
-    Returns the curves ``[frames, N_CONTROLS]`` at 100 Hz and the energy of each 160-sample block of the
-    audio (:func:`block_energy`, for the gate). ``progress(seconds)`` is told each chunk's audio seconds.
+    Returns the output ``[frames, n_out + n_cues]`` at 100 Hz (as :func:`predict`'s) and the energy of each
+    160-sample block of the audio (:func:`block_energy`, for the gate). ``progress(seconds)`` is told each chunk's audio seconds.
     """
     chunk_frames, margin = _grid(model, chunk_frames, margin)
     buf, buf0, n = np.zeros(0, np.float32), 0, 0  # the audio kept: samples buf0 .. n

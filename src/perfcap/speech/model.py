@@ -146,9 +146,9 @@ class UNet1D(nn.Module):
 
 
 def with_cue_head(model: UNet1D, n_cues: int) -> UNet1D:
-    """A copy of ``model`` with a mouth-shape head of ``n_cues`` logits beside its curves: every weight kept
-    (the output convolution's curve channels too, so the curves start as they were), the head's own
-    channels fresh. A model that has one already is copied as it is."""
+    """A copy of ``model`` with a mouth-shape head of ``n_cues`` logits beside its curves (0: none): every
+    weight kept (the output convolution's curve channels too, so the curves stay as they were), a new head's
+    channels fresh."""
     if model.cfg.n_cues == n_cues:
         return copy.deepcopy(model)
     new = UNet1D(replace(model.cfg, n_cues=n_cues))
