@@ -97,6 +97,9 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
     # Only (marker, joint) pairs where the joint moves the marker have Jacobian entries: about a quarter.
     pair_m, pair_s = torch.nonzero(w_sum > 0, as_tuple=True)
     wa_pair = wa[pair_m, :, pair_s]  # [P, K]
+    # where each pair's 3x3 block of rotation entries sits in a frame's flattened Jacobian [3M, 3 + 3S]
+    xyz, col = torch.meshgrid(torch.arange(3), torch.arange(3), indexing="ij")
+    at_pair = (((3 * pair_m[:, None, None] + xyz) * (3 + 3 * s)) + 3 + 3 * pair_s[:, None, None] + col).reshape(-1)
     solved_t = torch.as_tensor(solved)
     parent = int(skel.parents[root_joint])
     prior = torch.cat([torch.full((3,), prior_pos), torch.full((3 * s,), prior_rot)]).to(dt)  # [P]
@@ -134,7 +137,6 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
             # of zeros per iteration cost as much as the product below).
             jac = torch.zeros(f, 3 * m, 3 + 3 * s, dtype=dt)
             wj = torch.empty_like(jac)
-            j_rot = jac[:, :, 3:].unflatten(1, (m, 3)).unflatten(-1, (s, 3))  # a view [f, M, 3, S, 3 (column)]
             for _ in range(iters):
                 r = x - tgt  # [f, M, 3]
                 res = r.norm(dim=-1)
@@ -144,16 +146,19 @@ def refine_pose(skel: Skeleton, layout: Layout, config: np.ndarray, local_rot: n
                         - w_sum[pair_m, pair_s][None, :, None] * g_pos[:, solved_t[pair_s]])  # [f, P, 3]
                 g_par = g_rot[:, parent] if parent >= 0 else torch.eye(3, dtype=dt).expand(f, 3, 3)
                 jac[:, :, :3] = g_par[:, None].expand(-1, m, -1, -1).reshape(f, 3 * m, 3)
-                j_rot[:, pair_m, :, pair_s] = _cross(b[:, pair_s], ybar[:, :, None, :]).permute(1, 0, 3, 2)
+                j_pair = _cross(b[:, pair_s], ybar[:, :, None, :]).transpose(-1, -2)  # [f, P, 3 (xyz), 3 (column)]
+                jac.view(f, -1).index_copy_(1, at_pair, j_pair.reshape(f, -1))
                 torch.mul(jac, irls.repeat_interleave(3, dim=1)[..., None], out=wj)
                 params = torch.cat([t, theta.reshape(f, -1)], dim=-1)
-                h = jac.transpose(1, 2) @ wj + torch.diag_embed(2.0 * prior).expand(f, -1, -1)
+                h = jac.transpose(1, 2) @ wj
+                h.diagonal(dim1=1, dim2=2).add_(2.0 * prior)  # in place: no [f, P, P] diagonal matrices
                 g = (wj.transpose(1, 2) @ r.reshape(f, -1, 1))[..., 0] + 2.0 * prior * (params - centre)
-                diag = torch.diagonal(h, dim1=1, dim2=2)
-                # Positive definite, and the prior bounds its conditioning: float32 Cholesky suffices
-                # (a frame where it still fails takes no step and is damped harder).
-                chol, info = torch.linalg.cholesky_ex(h + torch.diag_embed(lam * diag))
-                step_ = torch.cholesky_solve(-g[..., None], chol)[..., 0]
+                # Positive definite, and the prior bounds its conditioning: a float32 solve suffices (a
+                # frame where it still fails takes no step and is damped harder). LU, not Cholesky: on these
+                # batches of small matrices torch's batched LU solve is the faster of the two.
+                diag = h.diagonal(dim1=1, dim2=2)
+                diag.add_(lam * diag)  # Marquardt's damping: lam x the diagonal
+                step_, info = torch.linalg.solve_ex(h, -g)
                 step_ = torch.where((info == 0)[:, None] & torch.isfinite(step_), step_, torch.zeros_like(step_))
                 t_new, theta_new = t + step_[:, :3], theta + step_[:, 3:].reshape(f, s, 3)
                 cand = pose(theta_new, t_new, rot0, pos0)

@@ -27,6 +27,7 @@ from perfcap.errors import PerfcapError, no_such
 from perfcap.speech.controls import CONTROLS, CUE_SHAPES
 from perfcap.speech.features import FPS, HOP, SR, mfcc
 from perfcap.speech.model import UNet1D, load
+from perfcap.speech.rules import shapes_to_cues
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "speech" / "speech_unet.pt"
 FEATURE_CHUNK = 60 * SR
@@ -106,7 +107,8 @@ def predict_stream(blocks: Iterable[np.ndarray], model: UNet1D, chunk_frames: in
     holding only one chunk of audio and its features at a time; the same curves, frame for frame.
 
     Returns the output ``[frames, n_out + n_cues]`` at 100 Hz (as :func:`predict`'s) and the energy of each
-    160-sample block of the audio (:func:`block_energy`, for the gate). ``progress(seconds)`` is told each chunk's audio seconds.
+    160-sample block of the audio (:func:`block_energy`, for the gate). ``progress(seconds)`` is told each
+    chunk's audio seconds.
     """
     chunk_frames, margin = _grid(model, chunk_frames, margin)
     buf, buf0, n = np.zeros(0, np.float32), 0, 0  # the audio kept: samples buf0 .. n
@@ -218,8 +220,6 @@ def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = Non
         np.multiply(curves100, w[:, None], out=curves100)  # in place: hours of curves are not copied
     curves = postprocess(curves100, FPS, fps, sharpen, sharpen_width, smooth)
     if model.cfg.n_cues:
-        from perfcap.speech.rules import shapes_to_cues
-
         shapes = head_shapes(c[:, n:], w)
         at = np.minimum((np.arange(len(curves.values)) * FPS / fps).round().astype(np.int64), len(shapes) - 1)
         curves.metadata["mouthCues"] = shapes_to_cues(shapes[at], fps)
