@@ -6,10 +6,11 @@
 
 The first step folds pairs of 10 ms frames into channels (``fold`` = 2: ``[B, 78, T/2]``) and the output
 conv unfolds them back (``2 * C`` channels -> ``[B, C, T]``), so the U-Net runs at 50 Hz for half the cost
-while the curves keep the 10 ms grid. A cue head (``n_cues`` = 9) is nine more output channels: the logits of
+while the curves keep the 10 ms grid. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time
+at each level, so the bottleneck sees about +-1 s of audio; the skips keep the 10 ms detail. Output: sigmoid,
+0..1 per control; with a cue head (``n_cues`` = 9), nine more channels after the curves, the logits of
 Rhubarb's mouth shapes, learned from the reference phones' shapes, so the cues come from the audio and not
-from thresholds on curves the network has smoothed. Each block is two (conv k=5, BatchNorm, GELU). Max pooling halves time at each level, so the bottleneck
-sees about +-1 s of audio; the skips keep the 10 ms detail. Output: sigmoid, 0..1 per control.
+from thresholds on curves the network has smoothed.
 
 Input normalisation, in the forward pass so every caller (animate, evaluate, train, finetune) gets the same:
 
