@@ -28,11 +28,11 @@ CHILD = r"""
 import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[2]))
-from perfcap.speech import audio, infer, export
+from perfcap.speech import infer, export
 ru0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
 c = infer.animate_file(sys.argv[1], fps=30)
-t1 = t2 = time.perf_counter()
+t2 = time.perf_counter()
 export.write(c, sys.argv[3])
 t3 = time.perf_counter()
 ru1 = resource.getrusage(resource.RUSAGE_SELF)

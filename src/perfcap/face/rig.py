@@ -32,12 +32,12 @@ import torch
 
 from perfcap.anim.curves import Curves
 from perfcap.anim.filters import hold_last, one_euro
+from perfcap.anim.rotations import sixd_to_mat
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 from perfcap.face.augment import normalize, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, from_crop, warp
 from perfcap.face.pose import POSE_NAMES, Camera, crop_view, head_angles, head_from_view, solve_translation
-from perfcap.anim.rotations import sixd_to_mat
 from perfcap.face.rig_train import dead_zone, load_rig
 from perfcap.face.track import Tracker, _grown
 from perfcap.face.train import progress_bar

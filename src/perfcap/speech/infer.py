@@ -192,12 +192,24 @@ def gate(curves: np.ndarray, audio: np.ndarray, gate_db: float = -60.0, hold_fra
 
 def run_100hz(audio: np.ndarray, model: UNet1D, bf16: bool = False, gate_db: float = -60.0
               ) -> tuple[np.ndarray, np.ndarray | None]:
-    """What :func:`animate` computes at 100 Hz from a whole ``[samples]`` signal: the gated curves
-    ``[frames, N_CONTROLS]`` and, for a model with a cue head, its mouth shapes ``[frames]`` (else ``None``)."""
-    c = predict(features_streamed(audio), model, bf16=bf16)
-    w = _gate_weight(frame_db(audio, len(c)), gate_db)
+    """What :func:`animate` computes at 100 Hz from a whole ``[samples]`` signal, by the same streamed path:
+    the gated curves ``[frames, N_CONTROLS]`` and, for a model with a cue head, its mouth shapes ``[frames]``
+    (else ``None``)."""
+    return _run([audio], model, bf16, gate_db)
+
+
+def _run(blocks: Iterable[np.ndarray], model: UNet1D, bf16: bool, gate_db: float | None,
+         progress: Callable[[float], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`predict_stream`, then the noise gate on the curves (in place: hours of curves are not copied)
+    and a cue head's shapes (rest where the gate holds the face): ``(curves [frames, n_out] at 100 Hz,
+    shapes [frames] or None)``."""
+    c, energy = predict_stream(blocks, model, bf16=bf16, progress=progress)
     n = model.cfg.n_out
-    return c[:, :n] * w[:, None], (head_shapes(c[:, n:], w) if model.cfg.n_cues else None)
+    w = _gate_weight(_db_of(energy, len(c)), gate_db) if gate_db is not None and gate_db > -200 else None
+    curves = c[:, :n]
+    if w is not None:
+        np.multiply(curves, w[:, None], out=curves)
+    return curves, (head_shapes(c[:, n:], w) if model.cfg.n_cues else None)
 
 
 def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = None, fps: float = 30.0,
@@ -212,15 +224,9 @@ def animate(audio: np.ndarray | Iterable[np.ndarray], model: UNet1D | None = Non
         if len(audio) == 0:
             raise PerfcapError("no audio samples")
         audio = [audio]
-    c, energy = predict_stream(audio, model, bf16=bf16, progress=progress)
-    n = model.cfg.n_out
-    w = _gate_weight(_db_of(energy, len(c)), gate_db) if gate_db is not None and gate_db > -200 else None
-    curves100 = c[:, :n]
-    if w is not None:
-        np.multiply(curves100, w[:, None], out=curves100)  # in place: hours of curves are not copied
+    curves100, shapes = _run(audio, model, bf16, gate_db, progress)
     curves = postprocess(curves100, FPS, fps, sharpen, sharpen_width, smooth)
-    if model.cfg.n_cues:
-        shapes = head_shapes(c[:, n:], w)
+    if shapes is not None:
         at = np.minimum((np.arange(len(curves.values)) * FPS / fps).round().astype(np.int64), len(shapes) - 1)
         curves.metadata["mouthCues"] = shapes_to_cues(shapes[at], fps)
     return curves

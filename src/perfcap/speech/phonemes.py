@@ -292,14 +292,20 @@ def parse_pho(text: str, language: str = "") -> list[Phone]:
     return merge_silences(phones)
 
 
+def _installed_mbrola(voice: str) -> Path:
+    """The voice file of an installed MBROLA voice; one clear error when the voice or mbrola is missing."""
+    vp = mbrola_voice_path(voice)
+    if vp is None or shutil.which("mbrola") is None:
+        raise PerfcapError(f"MBROLA voice {voice!r} not installed (run scripts/setup.sh)")
+    return vp
+
+
 def mbrola_render(pho: str, voice: str, tempo: float = 1.0, pitch: float = 1.0) -> tuple[np.ndarray, int]:
     """Render a ``.pho`` text (``phoneme ms [pos% Hz]...`` lines) with an MBROLA voice: ``(audio [samples]
     float32, sample_rate)``. ``tempo`` > 1 is slower, ``pitch`` multiplies f0."""
     import soundfile as sf
 
-    vp = mbrola_voice_path(voice)
-    if vp is None or shutil.which("mbrola") is None:
-        raise PerfcapError(f"MBROLA voice {voice!r} not installed (run scripts/setup.sh)")
+    vp = _installed_mbrola(voice)
     with tempfile.TemporaryDirectory() as td:
         pf, wf = os.path.join(td, "x.pho"), os.path.join(td, "x.wav")
         Path(pf).write_text(pho)
@@ -319,8 +325,7 @@ def mbrola_synth(
     ``tempo`` > 1 is slower (mbrola ``-t``, durations scale by it); ``pitch`` multiplies f0 (``-f``).
     Returns ``(audio [samples] float32, sample_rate, phones)`` with exact durations.
     """
-    if mbrola_voice_path(voice) is None or shutil.which("mbrola") is None:
-        raise PerfcapError(f"MBROLA voice {voice!r} not installed (run scripts/setup.sh)")
+    _installed_mbrola(voice)  # before espeak-ng: a missing voice says so, not "no phonemes"
     pho = subprocess.run(
         ["espeak-ng", "-v", f"mb-{voice}", "-q", "--pho", "-s", str(rate_wpm), text],
         capture_output=True, text=True, timeout=60,

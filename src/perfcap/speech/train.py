@@ -36,7 +36,7 @@ import torch
 from scipy.signal import fftconvolve, lfilter, resample_poly, sosfilt, butter
 
 from perfcap.anim.io import atomic_path, write_text_atomic
-from perfcap.errors import PerfcapError, no_such
+from perfcap.errors import no_such
 from perfcap.speech import data as data_mod
 from perfcap.speech.controls import CONTROLS, CUE_SHAPES, INDEX, N_CONTROLS, lip_aperture
 from perfcap.speech.evaluate import closure_counts, kind_of, pearson, phones_of, reference_shapes
@@ -329,7 +329,8 @@ def quick_eval(model: UNet1D, val: list[dict], max_utts: int = 120) -> dict:
         n = min(len(p), len(t))
         hits = -1
         if model.cfg.n_cues:
-            hits = int((y[:n, N_CONTROLS:].argmax(1) == shape_targets(u)[:n]).sum())
+            sh = u["shapes"] if "shapes" in u else shape_targets(u)  # train() computes them once
+            hits = int((y[:n, N_CONTROLS:].argmax(1) == sh[:n]).sum())
         res.setdefault(key, []).append((p[:n], t[:n], closure_counts(p[:n], phones_of(u["meta"])), hits))
     out = {}
     for key, items in res.items():
@@ -402,7 +403,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, train_u
     scale = control_scale([train_utts[i] for i in rs.permutation(len(train_utts))])
 
     model = init if init is not None else new_model(cfg, train_utts, rng)
-    if cues:
+    if cues and not model.cfg.n_cues:
         model = with_cue_head(model, len(CUE_SHAPES))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best, history = 0, -1.0, []
