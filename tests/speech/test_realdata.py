@@ -103,3 +103,26 @@ def test_shard_round_trip(shared, tmp_path):
         assert np.abs(b["audio"] / 32767 - u.audio).max() < 1e-3
         assert np.abs(b["curves"].astype(np.float32) - u.curves).max() < 1e-3
     assert realdata._shard_summary(path)["n"] == 2
+
+
+def test_asterisk_prompt_text():
+    assert realdata.asterisk_text("Please press * to cancel, or # to finish.") == \
+        "Please press star to cancel, or pound to finish."
+    assert realdata.asterisk_text("at [@]") == "at"
+    assert realdata.asterisk_text("[ascending tones]") == ""
+
+
+def test_asterisk_prompts_split_and_aligned():
+    train, val = realdata.asterisk_rows("train"), realdata.asterisk_rows("val")
+    assert not {r["name"] for r in train} & {r["name"] for r in val}  # whole prompts, each on one side
+    assert len(train) > 400 and 0.1 < len(val) / (len(train) + len(val)) < 0.2
+    assert realdata.asterisk_rows("test") == []  # the test's real voices are other people
+    row = next(r for r in train if r["name"] == "agent-pass")  # "Please enter your password followed by..."
+    u = realdata.asterisk_utterance(row, random.Random(0))
+    assert u.meta["engine"] == "asterisk" and u.meta["real"] is True
+    mids = [(p["start"] + p["end"]) / 2 for p in u.meta["phones"] if p["symbol"] in ("p", "b", "m")]
+    assert len(mids) >= 3  # please, password, pound
+    ap = realdata.bilabial_apertures(u.meta["phones"], u.curves.astype(np.float32))
+    assert (ap < 0.02).all()  # the rules shut the lips on every aligned p/b/m
+    jaw = u.curves[:, INDEX["jawOpen"]]
+    assert jaw.max() > 0.2 and jaw[:5].max() < 0.02

@@ -247,7 +247,8 @@ def register(subparsers) -> None:
                    help="training vocalizations, held vowels from a grunt to a scream (the shipped model has none; "
                         "see its card)")
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
-                   help="also the real voices: FSDD (aligned), the Piper neural voice, the real test clips")
+                   help="also the real voices: FSDD and the Asterisk prompts (aligned), the Piper neural voice, "
+                        "the real test clips")
     p.add_argument("--n-piper-train", type=int, default=600, help="Piper utterances for training")
     p.add_argument("--n-piper-val", type=int, default=40, help="Piper utterances for validation")
     p.add_argument("--n-piper-test", type=int, default=40, help="Piper utterances for test")

@@ -42,8 +42,8 @@ DRIVEN_STD = 0.01  # a control is "driven" in a group when its reference std exc
 BILABIAL = ("bilabial", "nasal_bilabial")
 VOWELS = frozenset(set(rules.TARGETS) - set(rules.DOMINANCE) | {"ə"})  # viseme classes that are vowels
 KINDS = {"espeak": "synthetic", "mbrola": "synthetic", "vocal": "synthetic", "piper": "neural_tts",
-         "fsdd": "real", "librispeech": "real", "recording": "real"}
-READ_SPEECH = ("librispeech", "recording")  # real read speech: the "real_read" group (a subset of "real")
+         "fsdd": "real", "asterisk": "real", "librispeech": "real", "recording": "real"}
+READ_SPEECH = ("librispeech", "recording", "asterisk")  # real read speech: the "real_read" group (a subset of "real")
 SPLITS = ("val", "test")
 # the targets: (group table, group, metric, minimum, required). Not required = checked when present.
 TARGETS = [

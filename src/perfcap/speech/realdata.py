@@ -8,11 +8,16 @@ the real-voice test clips.
 - **FSDD** (Free Spoken Digit Dataset, ``../shared/data/speech/fsdd``): 3,000 real recordings of the digits
   by 6 speakers, 8 kHz; the known word forced-aligned by pocketsphinx. Whole speakers are held out
   (:data:`FSDD_SPLIT`).
+- **Asterisk prompts** (Debian ``asterisk-core-sounds-en`` + ``-en-g722``, CC-BY-SA 3.0): about 560 IVR
+  prompts read by one professional voice (Allison Smith), 16 kHz, with their scripts; real read speech full of
+  p/b/m, the kind FSDD's digits lack. Forced-aligned like FSDD; whole prompts split 85/15 into train and
+  validation (:func:`asterisk_rows`), none in test: the test's real voices stay the LibriSpeech readers.
 - **real test clips**: the three LibriSpeech clips and ``english.wav`` with the transcripts in
   ``perfcap/data/speech/real_test_transcripts.json``; test split only, never trained on.
 
 Cache layout: shards beside the synthetic ``shard_NNNN.npz`` of a cache folder, with their own names so they
-never collide: ``{train,val,test}/shard_fsdd_NNNN.npz``, ``{train,val,test}/shard_piper_NNNN.npz`` and
+never collide: ``{train,val,test}/shard_fsdd_NNNN.npz``, ``{train,val,test}/shard_piper_NNNN.npz``,
+``{train,val}/shard_asterisk_NNNN.npz`` and
 ``test/shard_real_0000.npz`` (:func:`perfcap.speech.data.write_shard` format; existing shards are kept, so
 :func:`generate_real` resumes). ``perfcap speech generate-data -o DATA`` (``--real``, the default) runs it.
 """
@@ -250,18 +255,80 @@ def fsdd_utterance(row: dict, rng: random.Random) -> data.Utterance:
     """One FSDD recording: 16 kHz, 0.1..0.3 s of silence each side, peak 0.3..0.95 (like the synthetic
     data), the known word forced-aligned by pocketsphinx, rules curves at 100 Hz. Raises
     :class:`PerfcapError` when the alignment fails or does not cover the spoken word."""
-    a = audio_mod.load(shared_path("data", "speech", "fsdd", row["file"]))
+    return _recording_utterance(shared_path("data", "speech", "fsdd", row["file"]), row["text"], rng,
+                                "fsdd", row["speaker"], row["file"])
+
+
+def _recording_utterance(path: Path, text: str, rng: random.Random, engine: str, voice: str,
+                         name: str) -> data.Utterance:
+    """A real English recording with its known words: 0.1..0.3 s of silence each side, peak 0.3..0.95,
+    pocketsphinx forced alignment, refused (:class:`PerfcapError`) when the words do not cover the speech."""
+    a = audio_mod.load(path)
     pre, post = rng.uniform(0.1, 0.3), rng.uniform(0.1, 0.3)
     a = np.concatenate([np.zeros(int(pre * SR), np.float32), a, np.zeros(int(post * SR), np.float32)])
     a = a / (np.abs(a).max() + 1e-9) * rng.uniform(0.3, 0.95)
-    phones = align_pocketsphinx(a, row["text"])
+    phones = align_pocketsphinx(a, text)
     if not _word_fits_audio(a, phones):
-        raise PerfcapError(f"{row['file']}: the aligned word does not cover the speech")
-    meta = {"language": "en", "engine": "fsdd", "voice": row["speaker"], "text": row["text"],
-            "file": row["file"], "params": {"pad": [round(pre, 3), round(post, 3)]},
+        raise PerfcapError(f"{name}: the aligned word does not cover the speech")
+    meta = {"language": "en", "engine": engine, "voice": voice, "text": text,
+            "file": name, "params": {"pad": [round(pre, 3), round(post, 3)]},
             "duration": round(len(a) / SR, 3), "phones": [p.to_dict() for p in phones], "real": True,
             "timing": "pocketsphinx"}
     return data.Utterance(a.astype(np.float32), data.target_curves(phones, len(a)), meta)
+
+
+# --------------------------------------------------------------------------------------------- asterisk
+ASTERISK_SOUNDS = Path("/usr/share/asterisk/sounds")
+# language -> (the voice's folder, the transcript list); Debian main, CC-BY-SA 3.0, recorded by Allison Smith
+ASTERISK_VOICES = {"en": ("en_US_f_Allison", "/usr/share/doc/asterisk-core-sounds-en/core-sounds-en.txt.gz")}
+ASTERISK_VAL_SHARE = 0.15  # prompts (whole files) held out for validation, by a hash of the name
+_SPOKEN_SIGNS = {"*": " star ", "#": " pound "}
+
+
+def asterisk_text(line: str) -> str:
+    """A prompt's spoken words: ``[...]`` notes dropped (``[ascending tones]``, ``at [@]``), ``*``/``#`` read
+    as on a phone keypad ("star", "pound"); ``""`` when nothing is spoken."""
+    t = re.sub(r"\[[^\]]*\]", " ", line)
+    for k, v in _SPOKEN_SIGNS.items():
+        t = t.replace(k, v)
+    return " ".join(t.split())
+
+
+def asterisk_rows(split: str, language: str = "en") -> list[dict]:
+    """The Asterisk PBX prompts of ``split`` (``train``/``val``; none in test): ``{"file", "name", "text",
+    "speaker"}`` for every listed prompt with words and a 16 kHz G.722 recording. Real read speech by one
+    professional voice, rich in p/b/m ("please press the pound key"), from the Debian packages
+    ``asterisk-core-sounds-LANG`` and ``-LANG-g722`` (``scripts/setup.d/speech.sh``)."""
+    import gzip
+
+    if split not in ("train", "val", "test"):
+        raise PerfcapError(f"unknown split {split!r} (train, val or test)")
+    if split == "test":
+        return []
+    folder, listing = ASTERISK_VOICES[language]
+    root = ASTERISK_SOUNDS / folder
+    if not root.is_dir() or not Path(listing).is_file():
+        raise no_such(root, "folder", "the Asterisk prompts: run scripts/setup.sh (Debian asterisk-core-sounds-"
+                                      f"{language} and -{language}-g722)")
+    rows = []
+    with gzip.open(listing, "rt", encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith(";") or ":" not in line:
+                continue
+            name, text = (x.strip() for x in line.split(":", 1))
+            text, path = asterisk_text(text), root / f"{name}.g722"
+            if not text or not path.is_file():
+                continue
+            held = zlib.crc32(name.encode()) % 1000 < 1000 * ASTERISK_VAL_SHARE
+            if held == (split == "val"):
+                rows.append({"file": str(path), "name": name, "text": text, "speaker": folder})
+    return rows
+
+
+def asterisk_utterance(row: dict, rng: random.Random) -> data.Utterance:
+    """One Asterisk prompt, made as :func:`fsdd_utterance` makes an FSDD file (the words aligned, padded,
+    levelled; refused when they do not cover the speech)."""
+    return _recording_utterance(Path(row["file"]), row["text"], rng, "asterisk", row["speaker"], row["name"])
 
 
 def _row_rng(row: dict, seed: int = 0) -> random.Random:
@@ -324,12 +391,37 @@ def _shard_summary(path: Path) -> dict:
     return {"n": len(meta), "seconds": samples / SR, "bilabials": bil}
 
 
+def _recording_shards(folder: Path, name: str, rows: list[dict], make, seed: int,
+                      progress: bool) -> tuple[int, int, float]:
+    """The shards ``folder/shard_NAME_NNNN.npz`` of real recordings ``rows`` (``make(row, rng)`` each, those
+    it refuses skipped), existing ones kept; returns (utterances, refused, seconds)."""
+    from tqdm import tqdm
+
+    n = failed = 0
+    seconds = 0.0
+    for s in range(0, len(rows), SHARD_SIZE):
+        chunk = rows[s:s + SHARD_SIZE]
+        path = folder / f"shard_{name}_{s // SHARD_SIZE:04d}.npz"
+        if not path.exists():
+            utts = []
+            for row in tqdm(chunk, desc=f"{name} {folder.name} {path.name}", disable=not progress, unit="utt"):
+                try:
+                    utts.append(make(row, _row_rng(row, seed)))
+                except PerfcapError:
+                    pass  # counted below from the shard: chunk size minus what it holds
+            data.write_shard(path, utts)
+        sm = _shard_summary(path)
+        n, failed, seconds = n + sm["n"], failed + len(chunk) - sm["n"], seconds + sm["seconds"]
+    return n, failed, seconds
+
+
 def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 40, n_piper_test: int = 40,
                   seed: int = 0, progress: bool = True) -> dict:
     """Write the real-voice shards into the cache ``out`` (beside the synthetic ones); returns counts.
 
     FSDD: the files of each split's speakers (:data:`FSDD_SPLIT`) in chunks of 200 files, one shard per
-    chunk (``shard_fsdd_NNNN.npz``, failed alignments skipped and counted). Piper: ``n_piper_*`` utterances
+    chunk (``shard_fsdd_NNNN.npz``, failed alignments skipped and counted); the Asterisk prompts of train
+    and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``). Piper: ``n_piper_*`` utterances
     of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``). Test also gets
     ``shard_real_0000.npz`` (:func:`real_test_utterances`). Existing shards are kept (resumes).
     """
@@ -342,23 +434,14 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
     for split, n_piper in (("train", n_piper_train), ("val", n_piper_val), ("test", n_piper_test)):
         folder = out / split
         folder.mkdir(parents=True, exist_ok=True)
-        st = {"fsdd": 0, "fsdd_failed": 0, "piper": 0, "piper_bilabials": 0, "seconds": 0.0}
-        rows = fsdd_rows(FSDD_SPLIT[split])
-        for s in range(0, len(rows), SHARD_SIZE):
-            chunk = rows[s:s + SHARD_SIZE]
-            path = folder / f"shard_fsdd_{s // SHARD_SIZE:04d}.npz"
-            if not path.exists():
-                utts = []
-                for row in tqdm(chunk, desc=f"fsdd {split} {path.name}", disable=not progress, unit="utt"):
-                    try:
-                        utts.append(fsdd_utterance(row, _row_rng(row, seed)))
-                    except PerfcapError:
-                        pass  # counted below from the shard: chunk size minus what it holds
-                data.write_shard(path, utts)
-            sm = _shard_summary(path)
-            st["fsdd"] += sm["n"]
-            st["fsdd_failed"] += len(chunk) - sm["n"]
-            st["seconds"] += sm["seconds"]
+        st = {"piper": 0, "piper_bilabials": 0, "seconds": 0.0}
+        sources = [("fsdd", fsdd_rows(FSDD_SPLIT[split]), fsdd_utterance)]
+        if split != "test":
+            sources.append(("asterisk", asterisk_rows(split), asterisk_utterance))
+        for name, rows, make in sources:
+            n, failed, seconds = _recording_shards(folder, name, rows, make, seed, progress)
+            st[name], st[f"{name}_failed"] = n, failed
+            st["seconds"] += seconds
         texts = piper_texts(split, seed)
         rng = random.Random(seed + {"train": 10, "val": 11, "test": 12}[split])
         for s in range((n_piper + SHARD_SIZE - 1) // SHARD_SIZE):
