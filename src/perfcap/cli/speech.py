@@ -32,7 +32,8 @@ def cmd_generate(a) -> int:
     if a.real:
         from perfcap.speech import realdata
 
-        stats["real"] = realdata.generate_real(a.output, a.n_piper_train, a.n_piper_val, a.n_piper_test, a.seed)
+        stats["real"] = realdata.generate_real(a.output, a.n_piper_train, a.n_piper_val, a.n_piper_test, a.seed,
+                                               asterisk=a.asterisk)
     print(json.dumps({"out": a.output, **stats}))
     return 0
 
@@ -249,6 +250,8 @@ def register(subparsers) -> None:
     p.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
                    help="also the real voices: FSDD and the Asterisk prompts (aligned), the Piper neural voice, "
                         "the real test clips")
+    p.add_argument("--asterisk", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --real: the Asterisk prompts too (v3's cache had none; see the model card)")
     p.add_argument("--n-piper-train", type=int, default=600, help="Piper utterances for training")
     p.add_argument("--n-piper-val", type=int, default=40, help="Piper utterances for validation")
     p.add_argument("--n-piper-test", type=int, default=40, help="Piper utterances for test")

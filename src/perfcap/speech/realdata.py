@@ -416,13 +416,13 @@ def _recording_shards(folder: Path, name: str, rows: list[dict], make, seed: int
 
 
 def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 40, n_piper_test: int = 40,
-                  seed: int = 0, progress: bool = True) -> dict:
+                  seed: int = 0, progress: bool = True, asterisk: bool = True) -> dict:
     """Write the real-voice shards into the cache ``out`` (beside the synthetic ones); returns counts.
 
     FSDD: the files of each split's speakers (:data:`FSDD_SPLIT`) in chunks of 200 files, one shard per
     chunk (``shard_fsdd_NNNN.npz``, failed alignments skipped and counted); the Asterisk prompts of train
-    and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``). Piper: ``n_piper_*`` utterances
-    of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``). Test also gets
+    and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``; ``asterisk=False``: none).
+    Piper: ``n_piper_*`` utterances of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``). Test also gets
     ``shard_real_0000.npz`` (:func:`real_test_utterances`). Existing shards are kept (resumes).
     """
     from tqdm import tqdm
@@ -436,7 +436,7 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
         folder.mkdir(parents=True, exist_ok=True)
         st = {"piper": 0, "piper_bilabials": 0, "seconds": 0.0}
         sources = [("fsdd", fsdd_rows(FSDD_SPLIT[split]), fsdd_utterance)]
-        if split != "test":
+        if asterisk and split != "test":
             sources.append(("asterisk", asterisk_rows(split), asterisk_utterance))
         for name, rows, make in sources:
             n, failed, seconds = _recording_shards(folder, name, rows, make, seed, progress)
