@@ -422,8 +422,8 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
     FSDD: the files of each split's speakers (:data:`FSDD_SPLIT`) in chunks of 200 files, one shard per
     chunk (``shard_fsdd_NNNN.npz``, failed alignments skipped and counted); the Asterisk prompts of train
     and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``; ``asterisk=False``: none).
-    Piper: ``n_piper_*`` utterances of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``). Test also gets
-    ``shard_real_0000.npz`` (:func:`real_test_utterances`). Existing shards are kept (resumes).
+    Piper: ``n_piper_*`` utterances of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``).
+    Test also gets ``shard_real_0000.npz`` (:func:`real_test_utterances`). Existing shards are kept (resumes).
     """
     from tqdm import tqdm
 
