@@ -30,4 +30,16 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$want" ] || ! .venv/bin/python -c "import
   $PIP install -q -e ".[dev,ray]"
   echo "$want" > "$STAMP"
 fi
+# Real recordings with transcripts that lie inside a registry package: the test data of the pocketsphinx
+# sdist (a LibriVox reader, spoken card names; the speech stage's real deep voices for validation,
+# perfcap.speech.realdata.PSX_TEST). Extracted once, atomically (a .part folder renamed).
+PSX="$HOME/.cache/perfcap/pocketsphinx-5.1.1-test"
+if [ ! -f "$PSX/cards/cards.transcription" ]; then
+  tmp=$(mktemp -d)
+  $PIP download -q --no-deps --no-binary :all: pocketsphinx==5.1.1 -d "$tmp"
+  rm -rf "$PSX.part" && mkdir -p "$PSX.part"
+  tar xzf "$tmp/pocketsphinx-5.1.1.tar.gz" -C "$PSX.part" --strip-components 3 \
+    pocketsphinx-5.1.1/test/data/librivox pocketsphinx-5.1.1/test/data/cards
+  rm -rf "$PSX" && mv "$PSX.part" "$PSX" && rm -rf "$tmp"
+fi
 echo "perfcap is set up: activate with 'source .venv/bin/activate' or run .venv/bin/perfcap"

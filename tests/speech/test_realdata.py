@@ -126,3 +126,56 @@ def test_asterisk_prompts_split_and_aligned():
     assert (ap < 0.02).all()  # the rules shut the lips on every aligned p/b/m
     jaw = u.curves[:, INDEX["jawOpen"]]
     assert jaw.max() > 0.2 and jaw[:5].max() < 0.02
+
+
+def test_deepen_lowers_pitch_and_formants_and_keeps_timing():
+    row = next(r for r in realdata.asterisk_rows("train") if r["name"] == "agent-pass")
+    a = realdata.asterisk_utterance(row, random.Random(0)).audio
+    d = realdata.deepen(a, 0.5, 0.85)
+    assert d.shape == a.shape and np.abs(d).max() == pytest.approx(np.abs(a).max(), rel=1e-3)
+    import librosa
+
+    f0 = [np.nanmedian(librosa.pyin(x, fmin=50, fmax=500, sr=SR)[0]) for x in (a, d)]
+    assert f0[1] / f0[0] == pytest.approx(0.5, abs=0.06)  # Allison's ~200 Hz to ~100 Hz
+    cent = [np.median(librosa.feature.spectral_centroid(y=x, sr=SR)[0][librosa.feature.rms(y=x)[0] > 0.02])
+            for x in (a, d)]
+    assert 0.7 < cent[1] / cent[0] < 0.95  # the envelope moved down with the formants
+    env = [librosa.feature.rms(y=x)[0] for x in (a, d)]
+    assert np.corrcoef(*env)[0, 1] > 0.9  # words and pauses where they were: the source's curves still fit
+
+
+def test_deep_shards_copy_a_real_shard_as_its_own_kind(tmp_path):
+    from perfcap.speech.evaluate import kind_of
+    from perfcap.speech.train import group_of
+
+    rows = [r for r in realdata.asterisk_rows("val")][:2]
+    folder = tmp_path / "val"
+    folder.mkdir()
+    data.write_shard(folder / "shard_asterisk_0000.npz", [realdata.asterisk_utterance(r, random.Random(0)) for r in rows])
+    n, seconds = realdata.deep_shards(folder, progress=False)
+    assert n == 2 and seconds > 1
+    src = data.load_split(tmp_path, "val", pattern="shard_asterisk_*.npz")
+    deep = data.load_split(tmp_path, "val", pattern="shard_asteriskdeep_*.npz")
+    for s, d in zip(src, deep):
+        m = d["meta"]
+        assert m["engine"] == "asterisk_deep" and m["text"] == s["meta"]["text"] and m["phones"] == s["meta"]["phones"]
+        assert kind_of(m) == "real_processed" and group_of(m) == "real"  # trained as a real voice, reported apart
+        lo, hi = realdata.DEEP_F0
+        assert lo <= m["params"]["f0_factor"] <= hi
+        assert len(d["audio"]) == len(s["audio"]) and np.array_equal(d["curves"], s["curves"])
+        assert not np.array_equal(d["audio"], s["audio"])
+    assert realdata.deep_shards(folder, progress=False) == (n, seconds)  # kept, not made again
+
+
+def test_pocketsphinx_recordings_are_validation_only_and_aligned():
+    rows = realdata.psx_rows("val")
+    assert realdata.psx_rows("train") == [] and realdata.psx_rows("test") == []
+    assert {r["speaker"] for r in rows} == {"austen-reader", "cards"} and len(rows) == 10
+    row = next(r for r in rows if r["name"].endswith("0880"))
+    assert row["text"] == "he was not an ill disposed young man"
+    u = realdata.psx_utterance(row, random.Random(0))
+    assert u.meta["engine"] == "librivox" and u.meta["real"] is True
+    assert sum(p["symbol"] in ("p", "b", "m") for p in u.meta["phones"]) == 2  # disposed, man
+    assert (realdata.bilabial_apertures(u.meta["phones"], u.curves.astype(np.float32)) < 0.02).all()
+    cards = next(r for r in rows if r["name"] == "cards-005")
+    assert cards["text"] == "eight of spades four of clubs seven of hearts" and cards["engine"] == "recording"

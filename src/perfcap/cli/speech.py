@@ -33,7 +33,8 @@ def cmd_generate(a) -> int:
         from perfcap.speech import realdata
 
         stats["real"] = realdata.generate_real(a.output, a.n_piper_train, a.n_piper_val, a.n_piper_test, a.seed,
-                                               asterisk=a.asterisk)
+                                               asterisk=a.asterisk, deep=a.deep,
+                                               n_piper_bilabial=a.n_piper_bilabial)
     print(json.dumps({"out": a.output, **stats}))
     return 0
 
@@ -252,9 +253,13 @@ def register(subparsers) -> None:
                         "the real test clips")
     p.add_argument("--asterisk", action=argparse.BooleanOptionalAction, default=True,
                    help="with --real: the Asterisk prompts too (v3's cache had none; see the model card)")
+    p.add_argument("--deep", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --asterisk: each prompt again as a deep voice (WORLD vocoder; v4's cache had none)")
     p.add_argument("--n-piper-train", type=int, default=600, help="Piper utterances for training")
     p.add_argument("--n-piper-val", type=int, default=40, help="Piper utterances for validation")
     p.add_argument("--n-piper-test", type=int, default=40, help="Piper utterances for test")
+    p.add_argument("--n-piper-bilabial", type=int, default=1000,
+                   help="more Piper training utterances, from sentences rich in p/b/m (v4's cache had none)")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("train", help="train the U-Net on generated data")

@@ -299,9 +299,10 @@ def generate(out: str | Path, n_train: int = 4000, n_val_per_voice: int = 40, sh
     return stats
 
 
-def load_split(folder: str | Path, split: str) -> list[dict]:
-    """All utterances of a cached split: dicts with ``audio`` (int16), ``curves`` (float16), ``meta``."""
-    files = sorted(Path(folder, split).glob("shard_*.npz"))
+def load_split(folder: str | Path, split: str, pattern: str = "shard_*.npz") -> list[dict]:
+    """All utterances of a cached split (its shards matching ``pattern``): dicts with ``audio`` (int16),
+    ``curves`` (float16), ``meta``."""
+    files = sorted(Path(folder, split).glob(pattern))
     if not files:
         raise PerfcapError(f"no training data in {Path(folder, split)}: run `perfcap speech generate-data`")
     out = []

@@ -42,8 +42,9 @@ DRIVEN_STD = 0.01  # a control is "driven" in a group when its reference std exc
 BILABIAL = ("bilabial", "nasal_bilabial")
 VOWELS = frozenset(set(rules.TARGETS) - set(rules.DOMINANCE) | {"ə"})  # viseme classes that are vowels
 KINDS = {"espeak": "synthetic", "mbrola": "synthetic", "vocal": "synthetic", "piper": "neural_tts",
-         "fsdd": "real", "asterisk": "real", "librispeech": "real", "recording": "real"}
-READ_SPEECH = ("librispeech", "recording", "asterisk")  # real read speech: the "real_read" group (a subset of "real")
+         "fsdd": "real", "asterisk": "real", "librispeech": "real", "recording": "real",
+         "asterisk_deep": "real_processed", "librivox": "real"}  # real recordings through a vocoder (realdata.deepen): their own kind
+READ_SPEECH = ("librispeech", "recording", "asterisk", "librivox")  # real read speech: the "real_read" group (a subset of "real")
 SPLITS = ("val", "test")
 # the targets: (group table, group, metric, minimum, required). Not required = checked when present.
 TARGETS = [

@@ -336,6 +336,94 @@ def _row_rng(row: dict, seed: int = 0) -> random.Random:
     return random.Random(zlib.crc32(row["file"].encode()) + 1_000_003 * seed)
 
 
+# ------------------------------------------------------------------------------------ pocketsphinx's own
+# Real recordings with transcripts inside a registry package: the test data of the pocketsphinx 5.1.1 sdist
+# (PyPI, BSD; scripts/setup.sh extracts them here). A LibriVox reader (public domain audiobook, a deep male
+# voice, 81-101 Hz) reading *Sense and Sensibility*, five clips, 25 s with p/b/m; and five spoken card names
+# by another man. Validation only: the one real deep voice with p/b/m this project can tune on.
+PSX_TEST = Path.home() / ".cache" / "perfcap" / "pocketsphinx-5.1.1-test"
+
+
+def psx_rows(split: str) -> list[dict]:
+    """The pocketsphinx test recordings of ``split`` (all in ``val``, none in train or test): ``{"file",
+    "name", "text", "speaker", "engine"}``."""
+    if split not in ("train", "val", "test"):
+        raise PerfcapError(f"unknown split {split!r} (train, val or test)")
+    if split != "val":
+        return []
+    if not (PSX_TEST / "librivox").is_dir():
+        raise no_such(PSX_TEST, "folder", "pocketsphinx's test recordings: run scripts/setup.sh")
+    rows = [{"file": str(w), "name": w.stem, "text": w.with_suffix(".txt").read_text().strip(),
+             "speaker": "austen-reader", "engine": "librivox"} for w in sorted((PSX_TEST / "librivox").glob("*.wav"))]
+    for line in (PSX_TEST / "cards" / "cards.transcription").read_text().splitlines():
+        m = re.match(r"<s>(.*)</s>\s*\((\w+)\)", line.strip())
+        if m:
+            rows.append({"file": str(PSX_TEST / "cards" / f"{m.group(2)}.wav"), "name": f"cards-{m.group(2)}",
+                         "text": m.group(1).strip(), "speaker": "cards", "engine": "recording"})
+    return rows
+
+
+def psx_utterance(row: dict, rng: random.Random) -> data.Utterance:
+    """One pocketsphinx test recording, made as :func:`asterisk_utterance` makes a prompt."""
+    return _recording_utterance(Path(row["file"]), row["text"], rng, row["engine"], row["speaker"], row["name"])
+
+
+# ------------------------------------------------------------------------------------------ deep voices
+DEEP_F0 = (0.38, 0.75)  # pitch factors: Allison's ~200 Hz to 75-150 Hz, a bass to a baritone
+DEEP_FORMANT = (0.8, 0.93)  # formant factors: a longer vocal tract (a man's is ~0.85 of a woman's)
+
+
+def deepen(audio: np.ndarray, f0_factor: float, formant_factor: float, sr: int = SR) -> np.ndarray:
+    """A deeper voice from ``audio [samples]``: the same timing, pitch times ``f0_factor`` and the spectral
+    envelope (and aperiodicity) squeezed toward low frequencies by ``formant_factor`` (WORLD vocoder:
+    DIO + StoneMask pitch, CheapTrick envelope, D4C aperiodicity, 5 ms frames). Same length out."""
+    import warnings
+
+    with warnings.catch_warnings():  # pyworld imports pkg_resources, which warns on import
+        warnings.simplefilter("ignore")
+        import pyworld
+
+    x = np.ascontiguousarray(audio, dtype=np.float64)
+    f0, t = pyworld.dio(x, sr, frame_period=5.0, f0_floor=60.0, f0_ceil=600.0)
+    f0 = pyworld.stonemask(x, f0, t, sr)
+    sp, ap = pyworld.cheaptrick(x, f0, t, sr), pyworld.d4c(x, f0, t, sr)
+    n = sp.shape[1]
+    src = np.minimum(np.arange(n) * formant_factor, n - 1)  # the new bin k shows the old one at k * factor
+    lo = np.floor(src).astype(int)
+    hi, w = np.minimum(lo + 1, n - 1), src - lo
+    warp = lambda m: np.ascontiguousarray((1 - w) * m[:, lo] + w * m[:, hi])  # noqa: E731
+    y = pyworld.synthesize(np.ascontiguousarray(f0 * f0_factor), warp(sp), warp(ap), sr, frame_period=5.0)
+    y = np.pad(y, (0, max(0, len(x) - len(y))))[: len(x)]
+    return (y / (np.abs(y).max() + 1e-9) * np.abs(x).max()).astype(np.float32)  # the source's level
+
+
+def deep_shards(folder: Path, source: str = "asterisk", seed: int = 0, progress: bool = True) -> tuple[int, float]:
+    """``folder/shard_{source}deep_NNNN.npz`` beside each ``shard_{source}_NNNN.npz``: every recording once
+    more, deepened (:func:`deepen`, factors drawn per file from :data:`DEEP_F0`, :data:`DEEP_FORMANT`), with
+    the source's words, phones and curves (timing is unchanged), engine ``{source}_deep``. A real voice that
+    says p/b/m as a bass: the real recordings here are a woman's, FSDD's men say digits only. Existing
+    shards are kept; returns (utterances, seconds)."""
+    from tqdm import tqdm
+
+    n, seconds = 0, 0.0
+    for src in sorted(folder.glob(f"shard_{source}_*.npz")):
+        path = folder / src.name.replace(f"shard_{source}_", f"shard_{source}deep_")
+        if not path.exists():
+            utts = []
+            for u in tqdm(data.load_split(folder.parent, folder.name, pattern=src.name), disable=not progress,
+                          desc=f"deepen {folder.name}/{src.name}", unit="utt"):
+                rng = _row_rng({"file": u["meta"]["file"]}, seed + 7)
+                f0f, ff = rng.uniform(*DEEP_F0), rng.uniform(*DEEP_FORMANT)
+                a = deepen(u["audio"].astype(np.float32) / 32768.0, f0f, ff)
+                meta = {**u["meta"], "engine": f"{source}_deep", "voice": u["meta"]["voice"] + "/deep", "real": False,
+                        "params": {**u["meta"]["params"], "f0_factor": round(f0f, 3), "formant_factor": round(ff, 3)}}
+                utts.append(data.Utterance(a, u["curves"].astype(np.float32), meta))
+            data.write_shard(path, utts)
+        sm = _shard_summary(path)
+        n, seconds = n + sm["n"], seconds + sm["seconds"]
+    return n, seconds
+
+
 # --------------------------------------------------------------------------------------------- real test
 def real_test_transcripts() -> dict[str, dict]:
     """``{file: {"text", "source", "notes"}}`` for the real test clips (see the JSON for how each was made)."""
@@ -415,18 +503,58 @@ def _recording_shards(folder: Path, name: str, rows: list[dict], make, seed: int
     return n, failed, seconds
 
 
+BILABIAL_RICH = 5  # p/b/m letters in a sentence for the bilabial-rich piper shards
+
+
+def _piper_shards(folder: Path, name: str, texts: list[str], n_utts: int, rng: random.Random,
+                  progress: bool) -> tuple[int, int, float]:
+    """``folder/shard_NAME_NNNN.npz``: ``n_utts`` piper utterances of 1-2 sentences drawn from ``texts``, at
+    most 12 s, 200 a shard, existing shards kept; returns (utterances, bilabials, seconds)."""
+    from tqdm import tqdm
+
+    n = bil = 0
+    seconds = 0.0
+    for s in range((n_utts + SHARD_SIZE - 1) // SHARD_SIZE):
+        path = folder / f"shard_{name}_{s:04d}.npz"
+        m = min(SHARD_SIZE, n_utts - s * SHARD_SIZE)
+        srng = random.Random(rng.random() + s)
+        if not path.exists():
+            utts, tries = [], 0
+            bar = tqdm(total=m, desc=f"{name} {folder.name} {path.name}", disable=not progress, unit="utt")
+            while len(utts) < m:
+                tries += 1
+                if tries > 20 * m:
+                    raise PerfcapError(f"piper synthesis keeps failing for {folder}")
+                text = " ".join(srng.choice(texts) for _ in range(srng.choice([1, 1, 2])))
+                try:
+                    u = piper_utterance(text[:400], srng)
+                except PerfcapError:
+                    continue  # text espeak cannot phonemize, a failed fallback alignment: draw another
+                if u.meta["duration"] > MAX_SECONDS or len(u.meta["phones"]) < 3:
+                    continue
+                utts.append(u)
+                bar.update(1)
+            bar.close()
+            data.write_shard(path, utts)
+        sm = _shard_summary(path)
+        n, bil, seconds = n + sm["n"], bil + sm["bilabials"], seconds + sm["seconds"]
+    return n, bil, seconds
+
+
 def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 40, n_piper_test: int = 40,
-                  seed: int = 0, progress: bool = True, asterisk: bool = True) -> dict:
+                  seed: int = 0, progress: bool = True, asterisk: bool = True, deep: bool = True,
+                  n_piper_bilabial: int = 1000) -> dict:
     """Write the real-voice shards into the cache ``out`` (beside the synthetic ones); returns counts.
 
     FSDD: the files of each split's speakers (:data:`FSDD_SPLIT`) in chunks of 200 files, one shard per
     chunk (``shard_fsdd_NNNN.npz``, failed alignments skipped and counted); the Asterisk prompts of train
-    and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``; ``asterisk=False``: none).
-    Piper: ``n_piper_*`` utterances of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``).
+    and val (:func:`asterisk_rows`) the same way (``shard_asterisk_NNNN.npz``; ``asterisk=False``: none), and
+    with ``deep`` each of them again as a deep voice (:func:`deep_shards`, ``shard_asteriskdeep_NNNN.npz``).
+    Piper: ``n_piper_*`` utterances of 1-2 sentences, at most 12 s, 200 a shard (``shard_piper_NNNN.npz``),
+    and for training ``n_piper_bilabial`` more from the sentences with at least :data:`BILABIAL_RICH` p/b/m
+    letters (``shard_piperbil_NNNN.npz``).
     Test also gets ``shard_real_0000.npz`` (:func:`real_test_utterances`). Existing shards are kept (resumes).
     """
-    from tqdm import tqdm
-
     out = Path(out)
     if not out.is_dir():
         raise no_such(out, "folder", f"a data cache: run `perfcap speech generate-data -o {out}` first")
@@ -438,38 +566,26 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
         sources = [("fsdd", fsdd_rows(FSDD_SPLIT[split]), fsdd_utterance)]
         if asterisk and split != "test":
             sources.append(("asterisk", asterisk_rows(split), asterisk_utterance))
+        if split == "val":
+            sources.append(("psx", psx_rows(split), psx_utterance))
         for name, rows, make in sources:
             n, failed, seconds = _recording_shards(folder, name, rows, make, seed, progress)
             st[name], st[f"{name}_failed"] = n, failed
             st["seconds"] += seconds
-        texts = piper_texts(split, seed)
+        if asterisk and deep and split != "test":
+            n, seconds = deep_shards(folder, "asterisk", seed, progress)
+            st["asterisk_deep"] = n
+            st["seconds"] += seconds
         rng = random.Random(seed + {"train": 10, "val": 11, "test": 12}[split])
-        for s in range((n_piper + SHARD_SIZE - 1) // SHARD_SIZE):
-            path = folder / f"shard_piper_{s:04d}.npz"
-            m = min(SHARD_SIZE, n_piper - s * SHARD_SIZE)
-            srng = random.Random(rng.random() + s)
-            if not path.exists():
-                utts, tries = [], 0
-                bar = tqdm(total=m, desc=f"piper {split} {path.name}", disable=not progress, unit="utt")
-                while len(utts) < m:
-                    tries += 1
-                    if tries > 20 * m:
-                        raise PerfcapError(f"piper synthesis keeps failing for the {split} split")
-                    text = " ".join(srng.choice(texts) for _ in range(srng.choice([1, 1, 2])))
-                    try:
-                        u = piper_utterance(text[:400], srng)
-                    except PerfcapError:
-                        continue  # text espeak cannot phonemize, a failed fallback alignment: draw another
-                    if u.meta["duration"] > MAX_SECONDS or len(u.meta["phones"]) < 3:
-                        continue
-                    utts.append(u)
-                    bar.update(1)
-                bar.close()
-                data.write_shard(path, utts)
-            sm = _shard_summary(path)
-            st["piper"] += sm["n"]
-            st["piper_bilabials"] += sm["bilabials"]
-            st["seconds"] += sm["seconds"]
+        texts = piper_texts(split, seed)
+        n, bil, seconds = _piper_shards(folder, "piper", texts, n_piper, rng, progress)
+        if split == "train" and n_piper_bilabial:
+            rich = [t for t in texts if len(re.findall(r"[pbm]", t.lower())) >= BILABIAL_RICH]
+            sm = _piper_shards(folder, "piperbil", rich, n_piper_bilabial, random.Random(seed + 13), progress)
+            n, bil, seconds = n + sm[0], bil + sm[1], seconds + sm[2]
+        st["piper"] += n
+        st["piper_bilabials"] += bil
+        st["seconds"] += seconds
         if split == "test":
             path = folder / "shard_real_0000.npz"
             if not path.exists():

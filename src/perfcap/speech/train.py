@@ -198,9 +198,9 @@ def crop(utt: dict, n_frames: int, speed: float, rng: np.random.Generator
 
 
 def group_of(meta: dict) -> str:
-    """``"real"`` for real recordings and neural TTS (voices closer to a person's; the kinds of
+    """``"real"`` for real recordings (also processed ones) and neural TTS (voices closer to a person's; the kinds of
     :func:`perfcap.speech.evaluate.kind_of`), else ``"synthetic"``."""
-    return "real" if kind_of(meta) in ("real", "neural_tts") else "synthetic"
+    return "real" if kind_of(meta) in ("real", "real_processed", "neural_tts") else "synthetic"
 
 
 def join_short(utts: list[dict], min_frames: int = 300) -> list[dict]:
