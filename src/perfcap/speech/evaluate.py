@@ -41,9 +41,10 @@ PEAK_FLOOR = 0.05  # vowel peak aperture floor; a mouth whose peak stays under i
 DRIVEN_STD = 0.01  # a control is "driven" in a group when its reference std exceeds this
 BILABIAL = ("bilabial", "nasal_bilabial")
 VOWELS = frozenset(set(rules.TARGETS) - set(rules.DOMINANCE) | {"ə"})  # viseme classes that are vowels
+# "real_processed": real recordings through a vocoder (realdata.deepen), a kind of their own in the reports
 KINDS = {"espeak": "synthetic", "mbrola": "synthetic", "vocal": "synthetic", "piper": "neural_tts",
-         "fsdd": "real", "asterisk": "real", "librispeech": "real", "recording": "real",
-         "asterisk_deep": "real_processed", "librivox": "real"}  # real recordings through a vocoder (realdata.deepen): their own kind
+         "fsdd": "real", "asterisk": "real", "librispeech": "real", "recording": "real", "librivox": "real",
+         "asterisk_deep": "real_processed"}
 READ_SPEECH = ("librispeech", "recording", "asterisk", "librivox")  # real read speech: the "real_read" group (a subset of "real")
 SPLITS = ("val", "test")
 # the targets: (group table, group, metric, minimum, required). Not required = checked when present.

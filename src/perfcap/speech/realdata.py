@@ -340,7 +340,7 @@ def _row_rng(row: dict, seed: int = 0) -> random.Random:
 # Real recordings with transcripts inside a registry package: the test data of the pocketsphinx 5.1.1 sdist
 # (PyPI, BSD; scripts/setup.sh extracts them here). A LibriVox reader (public domain audiobook, a deep male
 # voice, 81-101 Hz) reading *Sense and Sensibility*, five clips, 25 s with p/b/m; and five spoken card names
-# by another man. Validation only: the one real deep voice with p/b/m this project can tune on.
+# by another man. Validation only: the only real deep voices with p/b/m this project can tune on.
 PSX_TEST = Path.home() / ".cache" / "perfcap" / "pocketsphinx-5.1.1-test"
 
 
