@@ -5,7 +5,8 @@
 1. On training takes, the offset changes from the layout mean that a solve measures (no shrink, no clamp)
    against the sampled ones; per offset and axis of its joint's frame the least-squares gain of one on the
    other (clipped 0-1.5). Gain >= 0.5: a direction the take pins down.
-2. On the validation takes, each solved four times with a configuration given: the solve's own estimate
+2. On the validation takes, the offsets measured as a solve measures them but from the true poses.
+3. On the validation takes, each solved four times with a configuration given: the solve's own estimate
    (shrink 0.25), the truth in the directions a take does not pin down, the truth in those it does, and
    the truth everywhere.
 """
@@ -17,7 +18,7 @@ import argparse
 import numpy as np
 
 from perfcap.body.evaluate import compare, error_stats, find_takes, held_out_take_names, make_case, pick_evenly
-from perfcap.body.solve import SolveConfig, _check_take, load_solver, plan_take, solve
+from perfcap.body.solve import SolveConfig, _check_take, calibrate_config, load_solver, plan_take, solve
 from perfcap.config import shared_path
 
 
@@ -56,6 +57,14 @@ def main() -> None:
     print(f"validation offsets, rms per axis: pinned {rms(found - t_v, pinned):.2f} cm (truth's spread "
           f"{rms(t_v, pinned):.2f}), not pinned {rms(found - t_v, used & ~pinned):.2f} cm "
           f"(with the gains {rms(gain * e_v - t_v, used & ~pinned):.2f}; spread {rms(t_v, used & ~pinned):.2f})")
+    from_truth = []
+    for p in paths:
+        case = make_case(p, lay, "paper", 0)
+        inl = ~case.missing
+        from_truth.append(calibrate_config(lay, case.global_rot, case.global_pos, np.nan_to_num(case.positions), inl,
+                                           0.0, 1e6) - lay.offsets)
+    print(f"offsets measured from the true poses, rms per axis: pinned "
+          f"{rms(np.asarray(from_truth) - t_v, pinned):.2f} cm")
     rows = {"the solve's own estimate (shrink 0.25)": lambda i: found[i],
             "truth where a take does not pin down": lambda i: np.where(pinned, found[i], t_v[i]),
             "truth where a take pins down": lambda i: np.where(pinned, t_v[i], found[i]),
