@@ -22,16 +22,15 @@ from perfcap.body.solve import SolveConfig, _check_take, calibrate_config, load_
 from perfcap.config import shared_path
 
 
-def measured(loaded, paths: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Measured and sampled offset changes ``[takes, M, K, 3]`` cm, paper noise, seed 0."""
-    cfg = SolveConfig(calibrate_shrink=0.0, calibrate_max_cm=1e6)
-    est, true = [], []
-    for p in paths:
-        case = make_case(p, loaded.layout, "paper", 0)
-        plan = plan_take(loaded, _check_take(loaded, case.positions, case.missing), case.rate_hz, cfg)
-        est.append(plan.config - loaded.layout.offsets)
-        true.append(case.config - loaded.layout.offsets)
-    return np.asarray(est), np.asarray(true)
+def cases_of(loaded, paths: list[str]) -> list:
+    """The evaluation's synthetic takes (:func:`perfcap.body.evaluate.make_case`), paper noise, seed 0."""
+    return [make_case(p, loaded.layout, "paper", 0) for p in paths]
+
+
+def offset_changes(loaded, cases: list, cfg: SolveConfig) -> np.ndarray:
+    """The offset changes from the layout mean ``[takes, M, K, 3]`` cm that a solve with ``cfg`` finds."""
+    return np.asarray([plan_take(loaded, _check_take(loaded, c.positions, c.missing), c.rate_hz, cfg).config
+                       - loaded.layout.offsets for c in cases])
 
 
 def main() -> None:
@@ -44,25 +43,24 @@ def main() -> None:
     root = shared_path("data", "mocap", "bandai-namco")
     names = sorted({p.name.split(".")[0] for p in root.rglob("*.bvh*") if p.name.endswith((".bvh", ".bvh.gz"))})
     train = pick_evenly([n for n in names if n not in set(val) | set(test)], a.train_takes)
-    e_tr, t_tr = measured(loaded, find_takes(train, root))
+    raw = SolveConfig(calibrate_shrink=0.0, calibrate_max_cm=1e6)  # what the take measures, unshrunk
+    cases = cases_of(loaded, find_takes(train, root))
+    e_tr, t_tr = offset_changes(loaded, cases, raw), np.asarray([c.config - lay.offsets for c in cases])
     gain = np.clip((e_tr * t_tr).sum(0) / ((e_tr ** 2).sum(0) + 1e-9), 0.0, 1.5)
     used = np.broadcast_to((lay.weights > 0)[..., None], gain.shape)
     pinned = (gain >= 0.5) & used
     paths = find_takes(sorted(val), root)
-    e_v, t_v = measured(loaded, paths)
-    found = np.clip(0.75 * e_v, -6.0, 6.0)
+    cases = cases_of(loaded, paths)
+    e_v, t_v = offset_changes(loaded, cases, raw), np.asarray([c.config - lay.offsets for c in cases])
+    found = offset_changes(loaded, cases, SolveConfig())  # the solve's own (shrink 0.25, clamped at 6 cm)
     rms = lambda x, m: float(np.sqrt((x[:, m] ** 2).mean()))  # noqa: E731
     print(f"{len(train)} training takes, {len(paths)} validation takes; {int(pinned.sum())} of {int(used.sum())} "
           f"offset directions pinned down (gain >= 0.5)")
     print(f"validation offsets, rms per axis: pinned {rms(found - t_v, pinned):.2f} cm (truth's spread "
           f"{rms(t_v, pinned):.2f}), not pinned {rms(found - t_v, used & ~pinned):.2f} cm "
           f"(with the gains {rms(gain * e_v - t_v, used & ~pinned):.2f}; spread {rms(t_v, used & ~pinned):.2f})")
-    from_truth = []
-    for p in paths:
-        case = make_case(p, lay, "paper", 0)
-        inl = ~case.missing
-        from_truth.append(calibrate_config(lay, case.global_rot, case.global_pos, np.nan_to_num(case.positions), inl,
-                                           0.0, 1e6) - lay.offsets)
+    from_truth = [calibrate_config(lay, c.global_rot, c.global_pos, np.nan_to_num(c.positions), ~c.missing, 0.0, 1e6)
+                  - lay.offsets for c in cases]
     print(f"offsets measured from the true poses, rms per axis: pinned "
           f"{rms(np.asarray(from_truth) - t_v, pinned):.2f} cm")
     rows = {"the solve's own estimate (shrink 0.25)": lambda i: found[i],
@@ -71,8 +69,7 @@ def main() -> None:
             "truth everywhere (oracle)": lambda i: t_v[i]}
     for name, make in rows.items():
         pos, rot = [], []
-        for i, p in enumerate(paths):
-            case = make_case(p, lay, "paper", 0)
+        for i, case in enumerate(cases):
             sol = solve(loaded, case.positions, case.missing, case.rate_hz, config=lay.offsets + make(i)).solution
             e = compare(case, sol, lay)
             pos.append(e["position_mm"].ravel())

@@ -118,7 +118,7 @@ def test_asterisk_prompts_split_and_aligned():
     assert len(train) > 400 and 0.1 < len(val) / (len(train) + len(val)) < 0.2
     assert realdata.asterisk_rows("test") == []  # the test's real voices are other people
     row = next(r for r in train if r["name"] == "agent-pass")  # "Please enter your password followed by..."
-    u = realdata.asterisk_utterance(row, random.Random(0))
+    u = realdata.listed_utterance(row, random.Random(0))
     assert u.meta["engine"] == "asterisk" and u.meta["real"] is True
     mids = [(p["start"] + p["end"]) / 2 for p in u.meta["phones"] if p["symbol"] in ("p", "b", "m")]
     assert len(mids) >= 3  # please, password, pound
@@ -130,7 +130,7 @@ def test_asterisk_prompts_split_and_aligned():
 
 def test_deepen_lowers_pitch_and_formants_and_keeps_timing():
     row = next(r for r in realdata.asterisk_rows("train") if r["name"] == "agent-pass")
-    a = realdata.asterisk_utterance(row, random.Random(0)).audio
+    a = realdata.listed_utterance(row, random.Random(0)).audio
     d = realdata.deepen(a, 0.5, 0.85)
     assert d.shape == a.shape and np.abs(d).max() == pytest.approx(np.abs(a).max(), rel=1e-3)
     import librosa
@@ -151,7 +151,7 @@ def test_deep_shards_copy_a_real_shard_as_its_own_kind(tmp_path):
     rows = [r for r in realdata.asterisk_rows("val")][:2]
     folder = tmp_path / "val"
     folder.mkdir()
-    data.write_shard(folder / "shard_asterisk_0000.npz", [realdata.asterisk_utterance(r, random.Random(0)) for r in rows])
+    data.write_shard(folder / "shard_asterisk_0000.npz", [realdata.listed_utterance(r, random.Random(0)) for r in rows])
     n, seconds = realdata.deep_shards(folder, progress=False)
     assert n == 2 and seconds > 1
     src = data.load_split(tmp_path, "val", pattern="shard_asterisk_*.npz")
@@ -173,7 +173,7 @@ def test_pocketsphinx_recordings_are_validation_only_and_aligned():
     assert {r["speaker"] for r in rows} == {"austen-reader", "cards"} and len(rows) == 10
     row = next(r for r in rows if r["name"].endswith("0880"))
     assert row["text"] == "he was not an ill disposed young man"
-    u = realdata.psx_utterance(row, random.Random(0))
+    u = realdata.listed_utterance(row, random.Random(0))
     assert u.meta["engine"] == "librivox" and u.meta["real"] is True
     assert sum(p["symbol"] in ("p", "b", "m") for p in u.meta["phones"]) == 2  # disposed, man
     assert (realdata.bilabial_apertures(u.meta["phones"], u.curves.astype(np.float32)) < 0.02).all()

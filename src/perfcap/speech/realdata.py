@@ -294,15 +294,19 @@ def asterisk_text(line: str) -> str:
     return " ".join(t.split())
 
 
+def _check_split(split: str) -> None:
+    if split not in ("train", "val", "test"):
+        raise PerfcapError(f"unknown split {split!r} (train, val or test)")
+
+
 def asterisk_rows(split: str, language: str = "en") -> list[dict]:
     """The Asterisk PBX prompts of ``split`` (``train``/``val``; none in test): ``{"file", "name", "text",
-    "speaker"}`` for every listed prompt with words and a 16 kHz G.722 recording. Real read speech by one
+    "speaker", "engine"}`` for every listed prompt with words and a 16 kHz G.722 recording. Real read speech by one
     professional voice, rich in p/b/m ("please press the pound key"), from the Debian packages
     ``asterisk-core-sounds-LANG`` and ``-LANG-g722`` (``scripts/setup.d/speech.sh``)."""
     import gzip
 
-    if split not in ("train", "val", "test"):
-        raise PerfcapError(f"unknown split {split!r} (train, val or test)")
+    _check_split(split)
     if split == "test":
         return []
     folder, listing = ASTERISK_VOICES[language]
@@ -321,14 +325,14 @@ def asterisk_rows(split: str, language: str = "en") -> list[dict]:
                 continue
             held = zlib.crc32(name.encode()) % 1000 < 1000 * ASTERISK_VAL_SHARE
             if held == (split == "val"):
-                rows.append({"file": str(path), "name": name, "text": text, "speaker": folder})
+                rows.append({"file": str(path), "name": name, "text": text, "speaker": folder, "engine": "asterisk"})
     return rows
 
 
-def asterisk_utterance(row: dict, rng: random.Random) -> data.Utterance:
-    """One Asterisk prompt, made as :func:`fsdd_utterance` makes an FSDD file (the words aligned, padded,
-    levelled; refused when they do not cover the speech)."""
-    return _recording_utterance(Path(row["file"]), row["text"], rng, "asterisk", row["speaker"], row["name"])
+def listed_utterance(row: dict, rng: random.Random) -> data.Utterance:
+    """One recording of a row list (:func:`asterisk_rows`, :func:`psx_rows`), made as :func:`fsdd_utterance`
+    makes an FSDD file (the words aligned, padded, levelled; refused when they do not cover the speech)."""
+    return _recording_utterance(Path(row["file"]), row["text"], rng, row["engine"], row["speaker"], row["name"])
 
 
 def _row_rng(row: dict, seed: int = 0) -> random.Random:
@@ -347,8 +351,7 @@ PSX_TEST = Path.home() / ".cache" / "perfcap" / "pocketsphinx-5.1.1-test"
 def psx_rows(split: str) -> list[dict]:
     """The pocketsphinx test recordings of ``split`` (all in ``val``, none in train or test): ``{"file",
     "name", "text", "speaker", "engine"}``."""
-    if split not in ("train", "val", "test"):
-        raise PerfcapError(f"unknown split {split!r} (train, val or test)")
+    _check_split(split)
     if split != "val":
         return []
     if not (PSX_TEST / "librivox").is_dir():
@@ -361,11 +364,6 @@ def psx_rows(split: str) -> list[dict]:
             rows.append({"file": str(PSX_TEST / "cards" / f"{m.group(2)}.wav"), "name": f"cards-{m.group(2)}",
                          "text": m.group(1).strip(), "speaker": "cards", "engine": "recording"})
     return rows
-
-
-def psx_utterance(row: dict, rng: random.Random) -> data.Utterance:
-    """One pocketsphinx test recording, made as :func:`asterisk_utterance` makes a prompt."""
-    return _recording_utterance(Path(row["file"]), row["text"], rng, row["engine"], row["speaker"], row["name"])
 
 
 # ------------------------------------------------------------------------------------------ deep voices
@@ -565,9 +563,9 @@ def generate_real(out: str | Path, n_piper_train: int = 600, n_piper_val: int = 
         st = {"piper": 0, "piper_bilabials": 0, "seconds": 0.0}
         sources = [("fsdd", fsdd_rows(FSDD_SPLIT[split]), fsdd_utterance)]
         if asterisk and split != "test":
-            sources.append(("asterisk", asterisk_rows(split), asterisk_utterance))
+            sources.append(("asterisk", asterisk_rows(split), listed_utterance))
         if split == "val":
-            sources.append(("psx", psx_rows(split), psx_utterance))
+            sources.append(("psx", psx_rows(split), listed_utterance))
         for name, rows, make in sources:
             n, failed, seconds = _recording_shards(folder, name, rows, make, seed, progress)
             st[name], st[f"{name}_failed"] = n, failed
