@@ -7,7 +7,7 @@ the BVH): ``perfcap body solve``, then ``perfcap body solve --actor`` with an ac
 on the same take, and ``perfcap --help``. Median of ``--runs`` runs; prints the CPU, the precision and
 the threads with every figure.
 
-    python benchmarks/body_day.py [--runs 3] [--threads 2]
+    python benchmarks/body_day.py [--runs 3] [--threads 2] [--model M.pt ...]
 """
 
 import argparse
@@ -55,19 +55,24 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--model", nargs="*", default=[""], help="model files to time in turn (default: the shipped one)")
     args = ap.parse_args()
     where = f"{cpu_name()}, {args.threads} threads, network {precision_name(cpu_has_fast_bf16())}"
     with tempfile.TemporaryDirectory() as d:
         take, out, actor = Path(d) / "take.c3d", Path(d) / "take.bvh", Path(d) / "actor.json"
         make_take(take)
         frames = 7200
-        th = ["--threads", str(args.threads)]
-        t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), *th], args.runs)
-        print(f"perfcap body solve, real 1-minute 120 Hz take ({frames} frames), whole process: {t:.2f} s = "
-              f"{frames / t:,.0f} frames/s ({where})")
-        subprocess.run(PERFCAP + ["body", "calibrate", str(take), "-o", str(actor), *th], check=True, capture_output=True)
-        t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), "--actor", str(actor), *th], args.runs)
-        print(f"perfcap body solve --actor (calibrated once), same take: {t:.2f} s = {frames / t:,.0f} frames/s ({where})")
+        for model in args.model:
+            th = ["--threads", str(args.threads)] + (["--model", model] if model else [])
+            name = model or "the shipped model"
+            t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), *th], args.runs)
+            print(f"perfcap body solve ({name}), real 1-minute 120 Hz take ({frames} frames), whole process: "
+                  f"{t:.2f} s = {frames / t:,.0f} frames/s ({where})")
+            subprocess.run(PERFCAP + ["body", "calibrate", str(take), "-o", str(actor), *th], check=True,
+                           capture_output=True)
+            t = timed(PERFCAP + ["body", "solve", str(take), "-o", str(out), "--actor", str(actor), *th], args.runs)
+            print(f"perfcap body solve --actor ({name}, calibrated once), same take: {t:.2f} s = "
+                  f"{frames / t:,.0f} frames/s ({where})")
         t = timed(PERFCAP + ["--help"], args.runs)
         print(f"perfcap --help: {t:.2f} s ({cpu_name()})")
 

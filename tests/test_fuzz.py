@@ -176,6 +176,9 @@ REGRESSIONS = {
     "body-model NaN weight": ("body-model", lambda t: _model_tree("body-model", t, lambda d: _nan_weight(d, "model"))),
     "body-model weights not a table": ("body-model", lambda t: _model_tree("body-model", t, lambda d: dict(d, model=3))),  # AttributeError
     "body-model layout off the skeleton": ("body-model", lambda t: _model_tree("body-model", t, lambda d: dict(d, skeleton=dict(d["skeleton"], names=["J%d" % i for i in range(22)])))),  # no file name
+    "body-model config net width 2**31": ("body-model", lambda t: _model_tree("body-model", t, lambda d: _big_config(d, "config_net_cfg", "width"))),
+    "body-model config net NaN weight": ("body-model", lambda t: _model_tree("body-model", t, lambda d: _nan_weight(d, "config_net"))),
+    "body-model config net for other markers": ("body-model", lambda t: _model_tree("body-model", t, lambda d: dict(d, config_net_cfg=dict(d["config_net_cfg"], num_markers=40)))),
     "body-model scalar reference": ("body-model", lambda t: _model_tree("body-model", t, lambda d: dict(d, reference=dict(d["reference"], positions=1.0)))),  # IndexError
     "speech-model widths 2**31": ("speech-model", lambda t: _model_tree("speech-model", t, lambda d: _big_config(d, "config", "widths"))),
     "face-model hidden 2**31": ("face-model", lambda t: _model_tree("face-model", t, lambda d: _big_config(d, "model_config", "hidden"))),

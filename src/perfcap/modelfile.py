@@ -102,7 +102,9 @@ def build_model(factory: Callable[[], torch.nn.Module], state: dict, p: Path, wh
     for k, v in state.items():
         if v.is_floating_point() and not torch.isfinite(v).all():
             raise PerfcapError(f"{p}: not {what} (weight {k} holds NaN or infinity: a damaged file)")
-    model = factory()
+    # The probe's shapes are checked and the file fills every parameter and buffer (strict load), so
+    # the network is allocated uninitialized: a random init of millions of weights is start-up time.
+    model = probe.to_empty(device="cpu")
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return model.eval()
 

@@ -221,15 +221,49 @@ class Stream:
         b, g, nz = self.batch, self.gen, self.noise
         idx = torch.from_numpy(self.frames[self.rng.integers(0, len(self.frames), size=b)])
         scale = sample_proportions(self.db.skeleton, b, g, nz.proportions)
-        g_rot, g_pos = self.pose(idx, scale)
         z = sample_marker_config(self.layout, b, g, nz.config)
+        return self._corrupted(idx, scale, z)
+
+    def sample_sets(self, sets: int, frames: int) -> dict[str, torch.Tensor]:
+        """``sets`` actors (proportions and marker configuration each), each seen in ``frames`` random
+        frames of one take, as a solve sees an actor: ``markers [S, N, M, 3]`` and ``visible [S, N, M]`` in
+        the local frame fitted with the layout's mean configuration (what a solve has before it has
+        calibrated), ``config [S, M, K, 3]`` the true offsets (cm), ``scale [S, J]``, ``frame [S, N]``, and
+        ``world``: the :meth:`sample_world` dict of the ``S * N`` frames (set-major)."""
+        g, nz = self.gen, self.noise
+        if not hasattr(self, "_take_spans"):
+            # A split holds whole takes, each a run of consecutive database frames: (first frame, length).
+            _, first, count = np.unique(self.db.take[self.frames], return_index=True, return_counts=True)
+            self._take_spans = np.stack([self.frames[first], count], axis=1)
+        spans = self._take_spans
+        pick = self.rng.choice(len(spans), size=sets, p=spans[:, 1] / spans[:, 1].sum())
+        start, length = spans[pick, 0], spans[pick, 1]
+        idx = start[:, None] + (self.rng.random((sets, frames)) * length[:, None]).astype(np.int64)
+        scale = sample_proportions(self.db.skeleton, sets, g, nz.proportions)
+        z = sample_marker_config(self.layout, sets, g, nz.config)
+        mu = torch.as_tensor(self.layout.offsets, dtype=torch.float32).expand(sets * frames, -1, -1, -1)
+        w = self._corrupted(torch.from_numpy(idx.reshape(-1)), scale.repeat_interleave(frames, 0),
+                            z.repeat_interleave(frames, 0), given=mu)
+        local = to_local(w["frame_rot"], w["frame_t"], w["markers"]) * w["visible"][..., None]
+        m = self.layout.num_markers
+        return {"markers": local.reshape(sets, frames, m, 3), "visible": w["visible"].float().reshape(sets, frames, m),
+                "config": z, "scale": scale, "frame": torch.from_numpy(idx), "world": w}
+
+    def _corrupted(self, idx: torch.Tensor, scale: torch.Tensor, z: torch.Tensor,
+                   given: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Frames ``idx [B]`` of actors ``scale [B, J]`` wearing markers ``z [B, M, K, 3]``: skinned,
+        corrupted, and the local frame fitted with ``given`` offsets (default: the configuration the
+        noise config says a solve has)."""
+        b, g, nz = len(idx), self.gen, self.noise
+        g_rot, g_pos = self.pose(idx, scale)
         clean = lbs(g_rot, g_pos, self.layout.joints, self.weights, z)
         x = C.jitter(clean, g, nz.jitter_cm) if nz.jitter_cm > 0 else clean
         x = C.swap_labels(x, g, nz.swap_p) if nz.swap_p > 0 else x
         x, occluded = C.paper_noise(x, g, nz.paper)
         visible = ~occluded
-        given = z
-        if nz.config_input > 0:
+        if given is None and nz.config_input <= 0:
+            given = z
+        elif given is None:
             # What a solve has: a configuration found on the take, off the true one by some part of
             # the spread between actors. The frame is fitted with it too, as the solve does.
             other = sample_marker_config(self.layout, b, g, nz.config)
@@ -244,7 +278,10 @@ class Stream:
                 "frame_rot": f_rot, "frame_t": f_t}
 
     def sample(self) -> dict[str, torch.Tensor]:
-        w = self.sample_world()
+        return self.in_local_frame(self.sample_world())
+
+    def in_local_frame(self, w: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A :meth:`sample_world` dict as a training batch (the class docstring)."""
         f_rot, f_t, visible = w["frame_rot"], w["frame_t"], w["visible"]
         return {
             "markers": to_local(f_rot, f_t, w["markers"]) * visible[..., None],

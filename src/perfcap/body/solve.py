@@ -27,6 +27,7 @@ from perfcap.anim.filters import savgol
 from perfcap.anim.skeleton import Skeleton, fk, local_positions
 from perfcap.body import gaps
 from perfcap.body.c3d import TakeFrames
+from perfcap.body.config_net import ConfigNet, ConfigNetConfig, frame_features
 from perfcap.body.frame import TORSO_MARKERS, TorsoReference, drop_violators, fit_frame, to_world
 from perfcap.body.layout import Layout, layout_from_dict
 from perfcap.body.model import ModelConfig, Solver
@@ -48,6 +49,8 @@ class LoadedSolver:
     reference: TorsoReference  # torso markers in the reference joint's frame
     dist_lo: np.ndarray  # [M, M] pairwise marker distance range seen in training (cm)
     dist_hi: np.ndarray
+    config_net: ConfigNet | None = None  # the configuration from many frames (perfcap.body.config_net)
+    first_pass: Solver | None = None  # the network whose output config_net reads (default: model)
 
 
 @dataclass
@@ -73,6 +76,8 @@ class SolveConfig:
     calibrate_shrink: float = 0.25  # pull of the measured offsets back to the layout mean
     calibrate_max_cm: float = 6.0  # largest change from the mean (what the network saw in training)
     calibrate_rounds: int = 1  # network solve and offset fit, alternated this many times
+    calibrate_net: bool = True  # the configuration network reads the offsets where the model has one
+    calibrate_net_frames: int = 64  # frames per estimate (what it was trained on); estimates averaged
     measure_bones: bool = True  # limb lengths from the markers after one marker fit (with refine)
     bone_frames: int = 500  # of the plan's frames
     # Outliers.
@@ -198,7 +203,14 @@ def load_solver(path: str | os.PathLike | None = None) -> LoadedSolver:
     except PerfcapError as e:
         raise bad(str(e)) from None
     model = build_model(lambda: Solver(cfg), ck.get("model"), p, "a perfcap body model")
-    return LoadedSolver(model, layout, skel, root, joints, reference, lo, hi)
+    net = None
+    if "config_net" in ck:
+        ncfg = config_from(ConfigNetConfig, ck.get("config_net_cfg"), p, "a perfcap body model")
+        if (ncfg.num_markers, ncfg.num_influences) != (m, k):
+            raise bad(f"configuration network for {ncfg.num_markers} x {ncfg.num_influences} markers, the layout has {m} x {k}")
+        net = build_model(lambda: ConfigNet(ncfg), ck["config_net"], p, "a perfcap body model")
+    first = build_model(lambda: Solver(cfg), ck["first_pass"], p, "a perfcap body model") if "first_pass" in ck else None
+    return LoadedSolver(model, layout, skel, root, joints, reference, lo, hi, net, first)
 
 
 # ---------------------------------------------------------------- pipeline pieces
@@ -357,8 +369,10 @@ def local_frames(positions: torch.Tensor, inliers: torch.Tensor, torso: np.ndarr
 
 
 def run_network(solver: LoadedSolver, local_markers: torch.Tensor, inliers: torch.Tensor, config: torch.Tensor,
-                chunk: int = 4096, bf16: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """Network on frames: local markers ``[F, M, 3]``, inliers ``[F, M]``, config ``[M, K, 3]`` (pre-weighted)."""
+                chunk: int = 4096, bf16: bool = True, first: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Network on frames: local markers ``[F, M, 3]``, inliers ``[F, M]``, config ``[M, K, 3]`` (pre-weighted);
+    ``first``: the first-pass network where the model file has one."""
+    model = solver.first_pass if first and solver.first_pass is not None else solver.model
     rots, poss = [], []
     vis = inliers.float()
     with torch.no_grad():
@@ -366,8 +380,8 @@ def run_network(solver: LoadedSolver, local_markers: torch.Tensor, inliers: torc
             x = local_markers[s:s + chunk] * vis[s:s + chunk, :, None]
             c = config.expand(x.shape[0], -1, -1, -1)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                y = solver.model(Solver.pack_input(x, vis[s:s + chunk], c))
-            r, p = solver.model.denormalize(y)
+                y = model(Solver.pack_input(x, vis[s:s + chunk], c))
+            r, p = model.denormalize(y)
             rots.append(r)
             poss.append(p)
     return torch.cat(rots), torch.cat(poss)
@@ -472,21 +486,50 @@ class TakePlan:
 
 
 def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, reference: TorsoReference,
-               config: np.ndarray, bf16: bool, max_gap: int = 0, batch: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+               config: np.ndarray, bf16: bool, max_gap: int = 0, batch: int = 4096, local: dict | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Local frames and the network on frames ``x [F, M, 3]`` with outlier-free ``inl [F, M]``: world
-    transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered)."""
+    transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered). ``local``: a dict
+    that also receives the local frames (``rot [F, 3, 3]``, ``t [F, 3]``): the take plan's first pass,
+    run by the model file's first-pass network where it has one."""
     torso = solver.layout.indices(list(TORSO_MARKERS))
     rigid = torso[reference.rigid.numpy()]
     ref = reference.with_offsets(torch.as_tensor(config[rigid, 0], dtype=torch.float32))
     f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
     cfg_t = torch.as_tensor(solver.layout.weights[..., None] * config, dtype=torch.float32)
-    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16)
+    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16,
+                               first=local is not None)
     n = solver.skeleton.num_joints
     g_rot = np.broadcast_to(np.eye(3), (x.shape[0], n, 3, 3)).copy()
     g_pos = np.zeros((x.shape[0], n, 3))
     g_rot[:, solver.joints] = (f_rot[:, None] @ rot_l).numpy()
     g_pos[:, solver.joints] = to_world(f_rot, f_t, pos_l).numpy()
+    if local is not None:
+        local.update(rot=f_rot, t=f_t)
     return g_rot, g_pos
+
+
+def estimate_config(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, g_rot: np.ndarray, g_pos: np.ndarray,
+                    frame: dict, frames: int = 64, bf16: bool = True) -> np.ndarray:
+    """The configuration network's offsets ``[M, K, 3]`` cm from a first pass (given the layout's mean):
+    markers ``x [F, M, 3]``, inliers ``inl [F, M]``, its joints ``g_rot``, ``g_pos`` (world, all skeleton
+    joints) and local ``frame`` (``rot``, ``t``). The frames are dealt into sets of ``frames``, the set
+    size it was trained on (its max pooling grows with the count), and the sets' estimates averaged."""
+    lay, f_rot, f_t = solver.layout, frame["rot"], frame["t"]
+    n = len(x)
+    vis = inl.float()
+    local = ((x - f_t[:, None]) @ f_rot) * vis[..., None]
+    r = f_rot.double().transpose(-1, -2)[:, None] @ torch.as_tensor(g_rot)
+    p = ((torch.as_tensor(g_pos) - f_t[:, None].double()) @ f_rot.double())
+    mu = torch.as_tensor(lay.offsets[:, 0], dtype=torch.float32)
+    feats = frame_features(local, vis, r.float(), p.float(), torch.as_tensor(lay.joints),
+                           torch.as_tensor(lay.weights, dtype=torch.float32), mu)
+    sets = max(1, n // frames)
+    order = np.random.default_rng(0).permutation(n)[:sets * frames] if n >= frames else \
+        np.random.default_rng(0).choice(n, size=frames)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        delta = solver.config_net.estimate(feats[torch.as_tensor(order)].reshape(sets, frames, -1)).mean(0)
+    return (lay.offsets + delta.double().numpy()) * (lay.weights > 0)[..., None]
 
 
 def _refine_kw(cfg: SolveConfig, rate_hz: float) -> dict:
@@ -526,8 +569,13 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
         return TakePlan(reference, actor.config.copy(), actor.skeleton, lo, hi)
     calibrate = config is None and cfg.calibrate
     cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
-    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
-    for _ in range(cfg.calibrate_rounds if calibrate else 0):
+    frame: dict = {}
+    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch, local=frame)
+    by_net = calibrate and cfg.calibrate_net and solver.config_net is not None
+    if by_net:
+        cfg_z = estimate_config(solver, x, inl, g_rot, g_pos, frame, cfg.calibrate_net_frames, bf16)
+        g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
+    for _ in range(cfg.calibrate_rounds if calibrate and not by_net else 0):
         cfg_z = calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
                                  cfg.calibrate_max_cm)
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)

@@ -74,6 +74,12 @@ class TrainConfig:
     config_input_noise: float = 0.0
     # Start from this checkpoint's weights and normalization (fine-tuning); empty: from scratch.
     init: str = ""
+    # The second pass of a solve: a configuration-network checkpoint (perfcap.body.train_config_net)
+    # and the model file of the first pass it reads; each batch is then config_sets actors whose given
+    # configuration is the one that network estimates from 64 of their frames (config_input unused).
+    config_net: str = ""
+    first_pass: str = ""
+    config_sets: int = 32
 
     @staticmethod
     def load(path: str | os.PathLike) -> "TrainConfig":
@@ -153,16 +159,32 @@ def save_checkpoint(path: Path, model: Solver, opt, step: int, cfg: TrainConfig,
                     "model_cfg": model.config_dict(), **plain(extra)}, tmp)  # plain: loads with weights_only
 
 
-def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = True) -> Path:
+def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = True,
+                 config_net: str | os.PathLike | None = None, first_pass: str | os.PathLike | None = None) -> Path:
     """A shipped model: weights (float16 by default) and everything ``solve`` needs, in one file of
-    tensors and plain data only (:func:`plain`), so it loads with ``weights_only=True``."""
+    tensors and plain data only (:func:`plain`), so it loads with ``weights_only=True``. ``config_net``:
+    a configuration-network checkpoint (:mod:`perfcap.body.train_config_net`), carried in the same file
+    with ``first_pass``, the model file of the solver whose first pass it was trained on (when that is
+    not this one)."""
+    def weights(state: dict) -> dict:
+        return {k: (v.half() if half and v.is_floating_point() and not k.startswith(("x_", "y_")) else v)
+                for k, v in state.items()}
+
     ck = load_checkpoint(checkpoint, "a perfcap body training checkpoint")
-    state = {k: (v.half() if half and v.is_floating_point() and not k.startswith(("x_", "y_")) else v)
-             for k, v in ck["model"].items()}
     keep = ("model_cfg", "cfg", "step", "layout_json", "skeleton", "reference", "solved_joints",
             "dist_lo", "dist_hi", "metrics")
+    doc = {"model": weights(ck["model"]), **{k: plain(ck[k]) for k in keep if k in ck}}
+    if config_net is not None:
+        net = load_checkpoint(config_net, "a configuration-network checkpoint")
+        doc.update(config_net=weights(net["model"]), config_net_cfg=plain(net["model_cfg"]),
+                   config_net_train=plain({"cfg": net["cfg"], "step": net["step"], "metrics": net["metrics"]}))
+    if first_pass is not None:
+        first = load_checkpoint(first_pass, "a perfcap body model")
+        if first.get("model_cfg") != doc.get("model_cfg"):
+            raise PerfcapError(f"{first_pass}: a first pass of another shape than {checkpoint}")
+        doc["first_pass"] = weights(first["model"])
     with atomic_path(out) as tmp:
-        torch.save({"model": state, **{k: plain(ck[k]) for k in keep if k in ck}}, tmp)
+        torch.save(doc, tmp)
     return Path(out)
 
 
@@ -217,6 +239,11 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         if rank == 0:
             print(f"resumed from {ck_path} at step {step}", file=sys.stderr)
     net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
+    sample = stream.sample
+    if cfg.config_net:
+        from perfcap.body.train_config_net import found_config_sampler
+
+        sample = found_config_sampler(stream, cfg)
     joint_w = torch.tensor([float(cfg.joint_weights.get(db.skeleton.names[j], 1.0)) for j in joints])
     val_stream = make_stream(cfg, db, val_frames, seed=10_000 + cfg.seed)
     extra = {"layout_json": layout.to_json(), "reference": stream.reference.to_dict(), "solved_joints": joints,
@@ -246,7 +273,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             stream.rng = np.random.default_rng(seg_seed)
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, step)
-        b = stream.sample()
+        b = sample()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             y_n = net(Solver.pack_input(b["markers"], b["visible"], b["config"]))
         pr, pp = model.denormalize(y_n)

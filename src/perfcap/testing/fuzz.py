@@ -903,7 +903,8 @@ def _actor_seeds(work: Path) -> list[Seed]:
 
 
 def _body_model_seeds(work: Path) -> list[Seed]:
-    """The shipped model file with its network swapped for a tiny one (same layout, skeleton, ranges)."""
+    """The shipped model file with its solver networks swapped for a tiny one (same layout, skeleton,
+    ranges, configuration network)."""
     import torch
 
     from perfcap.body.model import ModelConfig, Solver
@@ -913,6 +914,8 @@ def _body_model_seeds(work: Path) -> list[Seed]:
     cfg = dict(ck["model_cfg"], width=8, blocks=1)
     torch.manual_seed(0)
     ck["model_cfg"], ck["model"] = cfg, {k: v.half() for k, v in Solver(ModelConfig(**cfg)).state_dict().items()}
+    if "first_pass" in ck:
+        ck["first_pass"] = ck["model"]
     return [torch_seed(ck)]
 
 
