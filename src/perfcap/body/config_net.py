@@ -5,8 +5,10 @@ Measured from the poses of a first network pass, it leans on the layout's mean c
 was given (models/body/solver.card.md: 0.9 cm rms per axis from the truth in the directions a take pins
 down, which costs the joints 12 against 4 mm). This network reads the take instead: each of ``N`` frames
 (:func:`frame_features`: the corrupted markers in the local frame fitted with the mean configuration,
-the offsets they show from the first pass's joints, and their visibility) goes through the same MLP, the features are pooled over the frames (mean and max), and a head maps them to
-the offsets' change from the layout mean ``[M, K, 3]`` cm in the joints' frames.
+the offsets they show from the first pass's joints, and their visibility) goes through the same MLP,
+the features are pooled over the frames (mean and max), and a head maps them to what to add to the
+frames' average offset change (:meth:`ConfigNet.base`): the change from the layout mean ``[M, K, 3]``
+cm in the joints' frames.
 
 Trained on the solver's training stream (:meth:`perfcap.body.data.Stream.sample_sets`: sets of frames
 of one take worn by one sampled actor) with a mean squared error, so its output is the expected

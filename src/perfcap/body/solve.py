@@ -6,8 +6,10 @@ ranges seen in training) -> short gaps filled -> local frame (robust torso fit) 
 (:mod:`perfcap.body.refine`) -> BVH``.
 
 A take plan comes first, from a sample of frames: the actor's size, (with ``calibrate``, on by
-default) the marker offsets of this actor measured from a first pass's solved joints and fed to the
-network as the marker configuration, and the bone lengths (limbs measured from the markers).
+default) the marker offsets of this actor, read from a first pass by the configuration network
+(:mod:`perfcap.body.config_net`; a model file without one measures them from the first pass's joints
+by least squares) and fed to the network as the marker configuration, and the bone lengths (limbs
+measured from the markers).
 """
 
 from __future__ import annotations
@@ -486,19 +488,18 @@ class TakePlan:
 
 
 def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, reference: TorsoReference,
-               config: np.ndarray, bf16: bool, max_gap: int = 0, batch: int = 4096, local: dict | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+               config: np.ndarray, bf16: bool, max_gap: int = 0, batch: int = 4096, first: bool = False,
+               local: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Local frames and the network on frames ``x [F, M, 3]`` with outlier-free ``inl [F, M]``: world
-    transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered). ``local``: a dict
-    that also receives the local frames (``rot [F, 3, 3]``, ``t [F, 3]``): the take plan's first pass,
-    run by the model file's first-pass network where it has one."""
+    transforms of all skeleton joints ``[F, J, 3, 3]``, ``[F, J, 3]`` (unfiltered). ``first``: the take
+    plan's first pass (the model file's first-pass network where it has one); ``local``: a dict that
+    also receives the local frames (``rot [F, 3, 3]``, ``t [F, 3]``)."""
     torso = solver.layout.indices(list(TORSO_MARKERS))
     rigid = torso[reference.rigid.numpy()]
     ref = reference.with_offsets(torch.as_tensor(config[rigid, 0], dtype=torch.float32))
     f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
     cfg_t = torch.as_tensor(solver.layout.weights[..., None] * config, dtype=torch.float32)
-    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16,
-                               first=local is not None)
+    rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16, first=first)
     n = solver.skeleton.num_joints
     g_rot = np.broadcast_to(np.eye(3), (x.shape[0], n, 3, 3)).copy()
     g_pos = np.zeros((x.shape[0], n, 3))
@@ -548,7 +549,8 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
     over the take, so a long take needs one pass of this and one streaming pass.
 
     The configuration: ``config [M, K, 3]`` when known; an ``actor``'s (:mod:`perfcap.body.actor`, with
-    its bone lengths); else the layout's mean, calibrated on the take with ``cfg.calibrate``. Bone
+    its bone lengths); else the layout's mean, calibrated on the take with ``cfg.calibrate`` (by the
+    configuration network with ``cfg.calibrate_net`` where the file has one, :func:`estimate_config`). Bone
     lengths (without an actor): the network's medians (:func:`actor_skeleton`), then with
     ``cfg.measure_bones`` and ``cfg.refine`` the limbs measured from the markers after one marker fit
     on up to ``cfg.bone_frames`` of those frames (:func:`perfcap.body.refine.calibrate_bones`; one
@@ -570,7 +572,8 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
     calibrate = config is None and cfg.calibrate
     cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
     frame: dict = {}
-    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch, local=frame)
+    g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch, first=True,
+                              local=frame)
     by_net = calibrate and cfg.calibrate_net and solver.config_net is not None
     if by_net:
         cfg_z = estimate_config(solver, x, inl, g_rot, g_pos, frame, cfg.calibrate_net_frames, bf16)
