@@ -85,9 +85,12 @@ def test_model_file_carries_the_network_and_the_plan_uses_it(tiny_net, bandai_ta
     case = make_case(bandai_takes[0], plain.layout, "paper", 0, max_frames=120)
     take = _check_take(plain, case.positions, case.missing)
     by_fit = plan_take(plain, take, case.rate_hz).config
-    by_net = plan_take(with_net, take, case.rate_hz).config
+    by_net = plan_take(with_net, take, case.rate_hz, SolveConfig(calibrate_net_check="none")).config
     off = SolveConfig(calibrate_net=False)
     np.testing.assert_allclose(plan_take(with_net, take, case.rate_hz, off).config, by_fit, atol=1e-6)
     assert np.abs(by_net - by_fit).max() > 0.05  # the network, not the fit, chose the offsets
     used = plain.layout.weights > 0
     assert np.abs(by_net - plain.layout.offsets)[used].max() < 15.0  # and stayed near the layout (cm)
+    # By default the plan also solves with the fit's offsets and keeps whichever explains the markers better.
+    chosen = plan_take(with_net, take, case.rate_hz).config
+    assert np.allclose(chosen, by_net, atol=1e-6) or np.allclose(chosen, by_fit, atol=1e-6)

@@ -80,6 +80,9 @@ class SolveConfig:
     calibrate_rounds: int = 1  # network solve and offset fit, alternated this many times
     calibrate_net: bool = True  # the configuration network reads the offsets where the model has one
     calibrate_net_frames: int = 64  # frames per estimate (what it was trained on); estimates averaged
+    # Where the first pass does not know the motion, the network follows it: "fit" also solves with the
+    # offsets of the fit and keeps whichever explains the markers better after its second pass.
+    calibrate_net_check: str = "fit"
     measure_bones: bool = True  # limb lengths from the markers after one marker fit (with refine)
     bone_frames: int = 500  # of the plan's frames
     # Outliers.
@@ -125,6 +128,8 @@ class SolveConfig:
 
         if cfg.gap_fill not in FILLS:
             raise PerfcapError(f"{path}: gap_fill must be one of {', '.join(FILLS)}")
+        if cfg.calibrate_net_check not in ("fit", "none"):
+            raise PerfcapError(f"{path}: calibrate_net_check must be fit or none")
         return cfg
 
     def to_dict(self) -> dict:
@@ -576,8 +581,18 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
                               local=frame)
     by_net = calibrate and cfg.calibrate_net and solver.config_net is not None
     if by_net:
-        cfg_z = estimate_config(solver, x, inl, g_rot, g_pos, frame, cfg.calibrate_net_frames, bf16)
-        g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
+        z_net = estimate_config(solver, x, inl, g_rot, g_pos, frame, cfg.calibrate_net_frames, bf16)
+        tried = [z_net]
+        if cfg.calibrate_net_check == "fit":
+            tried.append(calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
+                                          cfg.calibrate_max_cm))
+        best = None
+        for z in tried:
+            r, p = _raw_solve(solver, x, inl, reference, z, bf16, batch=cfg.network_batch)
+            err = float(np.median(marker_errors(solver.layout, z, r, p, x_idx, ~inl.numpy())))
+            if best is None or err < best[0]:
+                best = (err, z, r, p)
+        _, cfg_z, g_rot, g_pos = best
     for _ in range(cfg.calibrate_rounds if calibrate and not by_net else 0):
         cfg_z = calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
                                  cfg.calibrate_max_cm)
