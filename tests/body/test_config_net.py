@@ -94,3 +94,27 @@ def test_model_file_carries_the_network_and_the_plan_uses_it(tiny_net, bandai_ta
     # By default the plan also solves with the fit's offsets and keeps whichever explains the markers better.
     chosen = plan_take(with_net, take, case.rate_hz).config
     assert np.allclose(chosen, by_net, atol=1e-6) or np.allclose(chosen, by_fit, atol=1e-6)
+
+
+def test_found_configuration_batches(tiny_net, small_db, layout):
+    """The second pass trains on the network's offsets; with a share below 1 the others get the truth moved."""
+    from perfcap.body.train_config_net import Batches, ConfigNetTrainConfig, FoundConfigBatches
+    from perfcap.body.solve import load_solver
+    from perfcap.modelfile import build_model
+
+    ck = torch.load(tiny_net[1], weights_only=True)
+    net = build_model(lambda: ConfigNet(ConfigNetConfig(**ck["model_cfg"])), ck["model"], tiny_net[1], "a net")
+    solver = load_solver()
+    cfg = ConfigNetTrainConfig(sets=4, frames=16, bf16=False)
+
+    def batch(share: float) -> tuple[dict, torch.Tensor]:
+        s = Stream(small_db, layout, batch=8, seed=5)
+        truth = Stream(small_db, layout, batch=8, seed=5).sample_sets(4, 16)["config"]
+        return FoundConfigBatches(Batches(s, solver, cfg), net, per_set=2, share=share, moved=0.0)(), truth
+
+    w = torch.as_tensor(layout.weights, dtype=torch.float32)[None, :, :, None]
+    exact, truth = batch(0.0)
+    assert exact["markers"].shape == (8, layout.num_markers, 3)
+    torch.testing.assert_close(exact["config"], w * truth.repeat_interleave(2, 0))  # moved by 0: the truth
+    found, _ = batch(1.0)
+    assert (found["config"] - exact["config"]).abs().max() > 0.05  # the network's reading, not the truth

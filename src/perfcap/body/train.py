@@ -76,10 +76,12 @@ class TrainConfig:
     init: str = ""
     # The second pass of a solve: a configuration-network checkpoint (perfcap.body.train_config_net)
     # and the model file of the first pass it reads; each batch is then config_sets actors whose given
-    # configuration is the one that network estimates from 64 of their frames (config_input unused).
+    # configuration is the one that network estimates from 64 of their frames; with config_net_share < 1
+    # the other actors are given the true one moved by up to config_input_noise (as without it).
     config_net: str = ""
     first_pass: str = ""
     config_sets: int = 32
+    config_net_share: float = 1.0
 
     @staticmethod
     def load(path: str | os.PathLike) -> "TrainConfig":

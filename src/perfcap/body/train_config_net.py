@@ -23,6 +23,7 @@ from perfcap.body.model import Solver
 from perfcap.body.solve import load_solver, remove_outliers
 from perfcap.body.data import load_database, split_groups
 from perfcap.body.frame import fit_frame
+from perfcap.body.synth import sample_marker_config
 from perfcap.body.train import TrainConfig, _resolve, lr_at, make_stream  # lr_at: the same schedule fields
 from perfcap.errors import PerfcapError
 from perfcap.modelfile import build_model, load_checkpoint, plain
@@ -101,10 +102,12 @@ class FoundConfigBatches:
     """Solver training batches (as :meth:`perfcap.body.data.Stream.sample`) whose configuration is the
     one a solve finds: each set's offsets estimated by ``net`` from its frames through the first pass,
     the local frame refitted with them, as the solve's second pass has it; ``per_set`` frames of each
-    set are the batch (``sets * per_set`` frames)."""
+    set are the batch (``sets * per_set`` frames). With ``share < 1`` the other sets are given the true
+    configuration moved by up to ``moved`` times an independent draw's deviation (as
+    ``TrainConfig.config_input_noise``): the solver keeps seeing errors unlike the network's."""
 
-    def __init__(self, batches: Batches, net: ConfigNet, per_set: int):
-        self.batches, self.net, self.per_set = batches, net, per_set
+    def __init__(self, batches: Batches, net: ConfigNet, per_set: int, share: float = 1.0, moved: float = 0.0):
+        self.batches, self.net, self.per_set, self.share, self.moved = batches, net, per_set, share, moved
 
     @torch.no_grad()
     def __call__(self) -> dict[str, torch.Tensor]:
@@ -113,6 +116,12 @@ class FoundConfigBatches:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bt.cfg.bf16):
             found = (bt.mu + self.net.estimate(feats)) * bt.used  # [S, M, K, 3]
         s, n = b["visible"].shape[:2]
+        if self.share < 1.0:
+            g = st.gen
+            other = sample_marker_config(st.layout, s, g, st.noise.config)
+            lam = self.moved * torch.rand(s, 1, 1, 1, generator=g)
+            moved = b["config"] + lam * (other - bt.mu)
+            found = torch.where(torch.rand(s, 1, 1, 1, generator=g) < self.share, found, moved)
         pick = (torch.arange(s)[:, None] * n + torch.arange(self.per_set)[None]).reshape(-1)
         w = {k: v[pick] for k, v in b["world"].items() if isinstance(v, torch.Tensor)}
         w["config"] = found.repeat_interleave(self.per_set, 0)
@@ -130,7 +139,8 @@ def found_config_sampler(stream, cfg) -> FoundConfigBatches:
                       "a configuration-network checkpoint")
     first = load_solver(_resolve(cfg.first_pass) if cfg.first_pass else None)
     sets_cfg = ConfigNetTrainConfig(sets=cfg.config_sets, frames=int(ck["cfg"]["frames"]), bf16=cfg.bf16)
-    return FoundConfigBatches(Batches(stream, first, sets_cfg), net, cfg.batch // cfg.config_sets)
+    return FoundConfigBatches(Batches(stream, first, sets_cfg), net, cfg.batch // cfg.config_sets,
+                              cfg.config_net_share, cfg.config_input_noise)
 
 
 @torch.no_grad()
