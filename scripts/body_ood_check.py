@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perfcap.anim.bvh import read_bvh
+from perfcap.anim.bvh import Bvh, read_bvh, write_bvh
 from perfcap.body.evaluate import evaluate_takes
 from perfcap.body.solve import SolveConfig
 from perfcap.cli.main import main as perfcap
@@ -34,14 +34,12 @@ def ood_takes(out: Path, truth_model: str) -> list[str]:
         bvh = out / (Path(name).stem + ".bvh")
         assert perfcap(["body", "solve", str(shared_path("data", "mocap", "real", name)), "-o", str(bvh),
                         "--model", truth_model]) == 0
-        rate_hz = read_bvh(bvh).fps
-        head, motion = bvh.read_text().split("MOTION\n")
-        frames = motion.strip().split("\n")[2:][::4]
-        n = len(frames) // pieces
+        solved = read_bvh(bvh)
+        motion = solved.motion[::4]
+        n = len(motion) // pieces
         for i in range(pieces):
-            seg = frames[i * n:(i + 1) * n]
             p = out / f"ood_{Path(name).stem}_{i}.bvh"
-            p.write_text(f"{head}MOTION\nFrames: {len(seg)}\nFrame Time: {4 / rate_hz:.7f}\n" + "\n".join(seg) + "\n")
+            write_bvh(p, Bvh(solved.skeleton, solved.joint_channels, motion[i * n:(i + 1) * n], 4 * solved.frame_time_s))
             paths.append(str(p))
     return paths
 

@@ -186,6 +186,9 @@ class Stream:
         self.offsets = torch.as_tensor(db.skeleton.offsets, dtype=torch.float32)
         self.weights = torch.as_tensor(self.layout.weights, dtype=torch.float32)
         self.reference = self.torso_reference()
+        # A split holds whole takes, each a run of consecutive database frames: (first frame, length).
+        _, first, count = np.unique(db.take[self.frames], return_index=True, return_counts=True)
+        self.take_spans = np.stack([self.frames[first], count], axis=1)
 
     def rigid_torso(self) -> np.ndarray:
         """``[T]`` bool: torso markers skinned to the reference joint alone."""
@@ -231,11 +234,7 @@ class Stream:
         calibrated), ``config [S, M, K, 3]`` the true offsets (cm), ``scale [S, J]``, ``frame [S, N]``, and
         ``world``: the :meth:`sample_world` dict of the ``S * N`` frames (set-major)."""
         g, nz = self.gen, self.noise
-        if not hasattr(self, "_take_spans"):
-            # A split holds whole takes, each a run of consecutive database frames: (first frame, length).
-            _, first, count = np.unique(self.db.take[self.frames], return_index=True, return_counts=True)
-            self._take_spans = np.stack([self.frames[first], count], axis=1)
-        spans = self._take_spans
+        spans = self.take_spans
         pick = self.rng.choice(len(spans), size=sets, p=spans[:, 1] / spans[:, 1].sum())
         start, length = spans[pick, 0], spans[pick, 1]
         idx = start[:, None] + (self.rng.random((sets, frames)) * length[:, None]).astype(np.int64)
@@ -254,28 +253,31 @@ class Stream:
         """Frames ``idx [B]`` of actors ``scale [B, J]`` wearing markers ``z [B, M, K, 3]``: skinned,
         corrupted, and the local frame fitted with ``given`` offsets (default: the configuration the
         noise config says a solve has)."""
-        b, g, nz = len(idx), self.gen, self.noise
+        g, nz = self.gen, self.noise
         g_rot, g_pos = self.pose(idx, scale)
         clean = lbs(g_rot, g_pos, self.layout.joints, self.weights, z)
         x = C.jitter(clean, g, nz.jitter_cm) if nz.jitter_cm > 0 else clean
         x = C.swap_labels(x, g, nz.swap_p) if nz.swap_p > 0 else x
         x, occluded = C.paper_noise(x, g, nz.paper)
         visible = ~occluded
-        if given is None and nz.config_input <= 0:
-            given = z
-        elif given is None:
-            # What a solve has: a configuration found on the take, off the true one by some part of
-            # the spread between actors. The frame is fitted with it too, as the solve does.
-            other = sample_marker_config(self.layout, b, g, nz.config)
-            mu = torch.as_tensor(self.layout.offsets, dtype=torch.float32)
-            lam = nz.config_input * torch.rand(b, 1, 1, 1, generator=g)
-            given = z + lam * (other - mu)
+        if given is None:
+            # What a solve has: a configuration found on the take (the frame is fitted with it too).
+            given = self.moved_config(z, nz.config_input) if nz.config_input > 0 else z
         # Scale the torso reference with the actor so the fit's tolerance is about rigidity, not size.
         ref = self.frame_reference(scale[:, self.ref_joint], given)
         f_rot, f_t, _ = fit_frame(x[:, self.torso], visible[:, self.torso], ref)
         return {"frame": idx, "scale": scale, "joint_rot": g_rot, "joint_pos": g_pos, "config": given,
                 "clean": clean, "markers": x, "visible": visible, "reference": ref,
                 "frame_rot": f_rot, "frame_t": f_t}
+
+    def moved_config(self, z: torch.Tensor, up_to: float) -> torch.Tensor:
+        """Configurations ``z [B, M, K, 3]`` (cm) moved by up to ``up_to`` times an independent draw's
+        deviation from the mean (uniform per sample): off the true one by some part of the spread
+        between actors, as one found on a take is."""
+        b = len(z)
+        other = sample_marker_config(self.layout, b, self.gen, self.noise.config)
+        mu = torch.as_tensor(self.layout.offsets, dtype=torch.float32)
+        return z + up_to * torch.rand(b, 1, 1, 1, generator=self.gen) * (other - mu)
 
     def sample(self) -> dict[str, torch.Tensor]:
         return self.in_local_frame(self.sample_world())

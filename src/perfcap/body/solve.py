@@ -505,14 +505,21 @@ def _raw_solve(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, referen
     f_rot, f_t = local_frames(x, inl, torso, ref, max_gap)
     cfg_t = torch.as_tensor(solver.layout.weights[..., None] * config, dtype=torch.float32)
     rot_l, pos_l = run_network(solver, (x - f_t[:, None]) @ f_rot, inl, cfg_t, chunk=batch, bf16=bf16, first=first)
-    n = solver.skeleton.num_joints
-    g_rot = np.broadcast_to(np.eye(3), (x.shape[0], n, 3, 3)).copy()
-    g_pos = np.zeros((x.shape[0], n, 3))
-    g_rot[:, solver.joints] = (f_rot[:, None] @ rot_l).numpy()
-    g_pos[:, solver.joints] = to_world(f_rot, f_t, pos_l).numpy()
+    g_rot, g_pos = all_joints(solver, f_rot[:, None] @ rot_l, to_world(f_rot, f_t, pos_l))
     if local is not None:
         local.update(rot=f_rot, t=f_t)
-    return g_rot, g_pos
+    return g_rot.double().numpy(), g_pos.double().numpy()
+
+
+def all_joints(solver: LoadedSolver, rot: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network's solved joints ``rot [F, J', 3, 3]``, ``pos [F, J', 3]`` placed among all skeleton
+    joints ``[F, J, 3, 3]``, ``[F, J, 3]``; the joints it does not solve (a static top root) are the
+    identity at the origin."""
+    n = solver.skeleton.num_joints
+    out_r = torch.eye(3, dtype=rot.dtype).expand(len(rot), n, 3, 3).clone()
+    out_p = torch.zeros(len(pos), n, 3, dtype=pos.dtype)
+    out_r[:, solver.joints], out_p[:, solver.joints] = rot, pos
+    return out_r, out_p
 
 
 def estimate_config(solver: LoadedSolver, x: torch.Tensor, inl: torch.Tensor, g_rot: np.ndarray, g_pos: np.ndarray,

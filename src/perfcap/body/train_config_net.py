@@ -19,11 +19,9 @@ import torch
 
 from perfcap.anim.io import atomic_path
 from perfcap.body.config_net import ConfigNet, ConfigNetConfig, frame_features
-from perfcap.body.model import Solver
-from perfcap.body.solve import load_solver, remove_outliers
+from perfcap.body.solve import all_joints, load_solver, remove_outliers, run_network
 from perfcap.body.data import load_database, split_groups
 from perfcap.body.frame import fit_frame
-from perfcap.body.synth import sample_marker_config
 from perfcap.body.train import TrainConfig, _resolve, lr_at, make_stream  # lr_at: the same schedule fields
 from perfcap.errors import PerfcapError
 from perfcap.modelfile import build_model, load_checkpoint, plain
@@ -70,7 +68,7 @@ class Batches:
         self.used = torch.as_tensor(lay.weights > 0)[None, :, :, None]
         self.joints = torch.as_tensor(lay.joints)
         self.weights = torch.as_tensor(lay.weights, dtype=torch.float32)
-        self.mean_in = (self.weights[..., None] * self.mu)[None]
+        self.mean_in = self.weights[..., None] * self.mu  # the first pass is given the mean, pre-weighted
 
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
         feats, target, _ = self.with_sets()
@@ -83,17 +81,11 @@ class Batches:
         b = self.stream.sample_sets(cfg.sets, cfg.frames)
         x, vis = b["markers"].reshape(-1, *b["markers"].shape[2:]), b["visible"].reshape(-1, b["visible"].shape[-1])
         # The solve's outlier test runs before its first pass; the features see what it keeps.
-        vis = remove_outliers(x, vis > 0, solver.dist_lo, solver.dist_hi).float()
-        x = x * vis[..., None]
-        first = solver.first_pass if solver.first_pass is not None else solver.model
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            y = first(Solver.pack_input(x, vis, self.mean_in.expand(len(x), -1, -1, -1)))
-        rot_l, pos_l = first.denormalize(y)
-        n = solver.skeleton.num_joints
-        rot = torch.eye(3).expand(len(x), n, 3, 3).clone()
-        pos = torch.zeros(len(x), n, 3)
-        rot[:, solver.joints], pos[:, solver.joints] = rot_l, pos_l
-        feats = frame_features(x, vis, rot, pos, self.joints, self.weights, self.mu[:, 0])
+        inl = remove_outliers(x, vis > 0, solver.dist_lo, solver.dist_hi)
+        x = x * inl[..., None]
+        rot, pos = all_joints(solver, *run_network(solver, x, inl, self.mean_in, chunk=len(x), bf16=cfg.bf16,
+                                                   first=True))
+        feats = frame_features(x, inl.float(), rot, pos, self.joints, self.weights, self.mu[:, 0])
         target = ((b["config"] - self.mu) * self.used).reshape(cfg.sets, -1)
         return feats.reshape(cfg.sets, cfg.frames, -1), target, b
 
@@ -117,11 +109,8 @@ class FoundConfigBatches:
             found = (bt.mu + self.net.estimate(feats)) * bt.used  # [S, M, K, 3]
         s, n = b["visible"].shape[:2]
         if self.share < 1.0:
-            g = st.gen
-            other = sample_marker_config(st.layout, s, g, st.noise.config)
-            lam = self.moved * torch.rand(s, 1, 1, 1, generator=g)
-            moved = b["config"] + lam * (other - bt.mu)
-            found = torch.where(torch.rand(s, 1, 1, 1, generator=g) < self.share, found, moved)
+            moved = st.moved_config(b["config"], self.moved)
+            found = torch.where(torch.rand(s, 1, 1, 1, generator=st.gen) < self.share, found, moved)
         pick = (torch.arange(s)[:, None] * n + torch.arange(self.per_set)[None]).reshape(-1)
         w = {k: v[pick] for k, v in b["world"].items() if isinstance(v, torch.Tensor)}
         w["config"] = found.repeat_interleave(self.per_set, 0)
@@ -164,7 +153,7 @@ def validate(model: ConfigNet, batches: Batches, cfg: ConfigNetTrainConfig) -> d
 def train(cfg: ConfigNetTrainConfig, progress: bool = True) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    out_dir = _resolve(cfg.out_dir) if not Path(cfg.out_dir).is_absolute() else Path(cfg.out_dir)
+    out_dir = _resolve(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ck_path = out_dir / "checkpoint.pt"
     db = load_database(_resolve(cfg.database))
@@ -173,8 +162,7 @@ def train(cfg: ConfigNetTrainConfig, progress: bool = True) -> dict:
     stream = make_stream(noise_cfg, db, split["train"], seed=cfg.seed)
     val_stream = make_stream(noise_cfg, db, split["val"], seed=10_000 + cfg.seed)
     lay = stream.layout
-    solver = load_solver(cfg.solver or None)
-    solver.model.eval()
+    solver = load_solver(cfg.solver or None)  # in eval mode
     train_b, val_b = Batches(stream, solver, cfg), Batches(val_stream, solver, cfg)
     torch.manual_seed(cfg.seed)
     model = ConfigNet(ConfigNetConfig(lay.num_markers, lay.joints.shape[1], cfg.width, cfg.frame_layers,
