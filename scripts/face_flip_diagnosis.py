@@ -13,20 +13,8 @@ import torch
 
 import perfcap.face.rig as rig
 import perfcap.face.rig_train as rig_train
-
-# iBUG 68-point landmarks: each point's mirror image (jaw, brows, nose, eyes, outer and inner lips)
-FLIP68 = (list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] + [35, 34, 33, 32, 31]
-          + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40] + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55]
-          + [64, 63, 62, 61, 60, 67, 66, 65])
-SIDES = (("_L", "_R"), ("_R", "_L"), ("Left", "Right"), ("Right", "Left"))
-
-
-def mirror_name(name: str) -> str:
-    """The control of the other side (``eyeBlink_L`` -> ``eyeBlink_R``, ``jawLeft`` -> ``jawRight``)."""
-    for a, b in SIDES:
-        if name.endswith(a):
-            return name[: -len(a)] + b
-    return name
+from perfcap.face.labels import IBUG68_FLIP
+from perfcap.face.rig_train import MIRROR_6D, MIRROR_X, mirror_controls
 
 
 class FlipAverage(torch.nn.Module):
@@ -36,18 +24,16 @@ class FlipAverage(torch.nn.Module):
     def __init__(self, net: torch.nn.Module, names: list[str]):
         super().__init__()
         self.net, self.cfg = net, net.cfg
-        self.register_buffer("controls", torch.tensor([names.index(mirror_name(n)) for n in names]))
-        self.register_buffer("points", torch.tensor(FLIP68))
-        # S R S for S = diag(-1, 1, 1), on the two vectors of the 6D rotation (rows or columns alike)
-        self.register_buffer("first", torch.tensor([1.0, -1.0, -1.0]))
-        self.register_buffer("second", torch.tensor([-1.0, 1.0, 1.0]))
-        self.register_buffer("x_mirror", torch.tensor([-1.0, 1.0]))
+        self.register_buffer("controls", torch.from_numpy(mirror_controls(names)))
+        self.register_buffer("points", torch.tensor(IBUG68_FLIP))
+        self.register_buffer("mirror_6d", torch.from_numpy(MIRROR_6D))
+        self.register_buffer("x_mirror", torch.from_numpy(MIRROR_X))
 
     def forward(self, x: torch.Tensor):
         p, logit, w, r = self.net(x)
         pm, logit_m, wm, rm = self.net(torch.flip(x, dims=[-1]))
         pm = pm[:, self.points] * self.x_mirror
-        rm = torch.cat([rm[:, :3] * self.first, rm[:, 3:] * self.second], 1)
+        rm = rm * self.mirror_6d
         return (p + pm) / 2, (logit + logit_m) / 2, (w + wm[:, self.controls]) / 2, (r + rm) / 2
 
 
@@ -67,5 +53,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    assert sorted(FLIP68) == list(range(68))
     sys.exit(main())

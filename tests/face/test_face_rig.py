@@ -1,6 +1,7 @@
 """Image to rig controls (issue 10): the shipped rig network and the fitting path on real video, photos and
 held-out renders, the CLI's outputs and its errors."""
 
+import json
 import subprocess
 import sys
 
@@ -161,7 +162,9 @@ def test_train_rig_trains_resumes_and_exports(tmp_path):
     r = cli(*args, "--steps", 4, "--export", out)
     assert r.returncode == 0 and "resumed from" in r.stderr and "at step 2" in r.stderr, r.stderr
     model, pkg = load_rig(out)
-    assert pkg["step"] == 4 and len(pkg["meta"]["dead_zone"]) == 53 and len(pkg["history"]) == 2
+    hist = json.loads((run / "summary.json").read_text())["history"]
+    best = min(hist, key=lambda h: h["weights_mae"] + h["rotation_deg"] / 30)["step"]  # validation's choice
+    assert [h["step"] for h in hist] == [2, 4] and pkg["step"] == best and len(pkg["meta"]["dead_zone"]) == 53
     import torch
 
     stored = torch.load(out, weights_only=True)["model"].values()
@@ -182,3 +185,34 @@ def test_a_face_lost_for_a_stretch_is_marked_and_found_again(tmp_path, franck):
     assert r.returncode == 0, r.stderr
     found = read(out)["found"]
     assert found[:6].all() and not found[6:12].any() and found[13:].all()  # re-acquired within a frame
+
+
+def test_a_mirrored_render_gives_the_mirrored_training_sample():
+    """The flip augmentation (``rig_train.mirror_crop``, ``mirror_controls``, ``MIRROR_6D``) against the
+    geometry: the render mirrored as a whole picture (image, landmarks, camera, pose ``S R S``, sides of the
+    controls) crops to exactly the mirrored crop, points, weights and rotation."""
+    from perfcap.face import rig_train as rt
+    from perfcap.face.labels import IBUG68_FLIP
+    from perfcap.face.pose import head_angles, head_matrix
+    from perfcap.face.synth import generate
+
+    g = generate(3, seed=7, real_backgrounds=False)
+    r = rt.Renders(g["images"], g["landmarks"], g["weights"], g["pose"], g["camera"], [str(n) for n in g["names"]])
+    w = r.images.shape[2]
+    cmap = rt.mirror_controls(r.names)
+    assert r.names[cmap[r.names.index("eyeBlink_L")]] == "eyeBlink_R" and sorted(cmap) == list(range(53))
+    s = np.diag([-1.0, 1.0, 1.0])
+    pts = np.stack([w - 1 - r.landmarks[..., 0], r.landmarks[..., 1]], -1)[:, list(IBUG68_FLIP)]
+    cam = r.camera.copy()
+    cam[:, 1] = w - 1 - cam[:, 1]
+    pose = r.pose.copy()
+    pose[:, :3] = head_angles(s @ head_matrix(r.pose[:, :3]) @ s)
+    m = rt.Renders(np.ascontiguousarray(r.images[:, :, ::-1]), pts, r.weights[:, cmap], pose, cam, r.names)
+    rng = np.random.default_rng(0)
+    for i in range(len(r)):
+        xa, pa, wa, ra = rt.rig_sample(r, i, 96, None, rng)
+        xb, pb, wb, rb = rt.rig_sample(m, i, 96, None, rng)
+        xm, pm = rt.mirror_crop(xa, pa)
+        assert np.abs(xm - xb).mean() < 1e-3 and np.abs(pm - pb).max() < 1e-4
+        assert np.abs(ra * rt.MIRROR_6D - rb).max() < 1e-4 and np.array_equal(wa[cmap], wb)
+        assert np.abs(ra * rt.MIRROR_6D - ra).max() > 1e-3 or abs(r.pose[i, 0]) < 1  # a turned head changes

@@ -32,6 +32,7 @@ from perfcap.anim.rotations import mat_angle, sixd_to_mat
 from perfcap.errors import PerfcapError, no_such
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
+from perfcap.face.labels import IBUG68_FLIP
 from perfcap.face.model import RigConfig, RigNet, n_params
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
@@ -54,6 +55,10 @@ class RigTrainConfig:
     w_rotation: float = 1.0
     w_face: float = 0.05
     real_frac: float = 0.0  # share of each batch from a real actor's video (landmark loss only), if given
+    # share of the faces mirrored (left and right controls swapped): twice the faces, and a network that
+    # reads a face and its mirror image alike (averaging the two readings had cut validation's rotation
+    # error by a tenth, scripts/face_flip_diagnosis.py)
+    flip: float = 0.5
     bf16: bool = True
     seed: int = 0
     eval_every: int = 500
@@ -112,6 +117,31 @@ def rig_sample(r: Renders, i: int, size: int, aug: AugmentConfig | None, rng: np
     view = crop_view(window_cam(r.camera[i], r.images.shape[1]), c.cx, c.cy, c.angle)
     rv = head_in_view(head_matrix(r.pose[i, :3]), view)
     return normalize(g), pts, r.weights[i], np.concatenate([rv[:, 0], rv[:, 1]]).astype(np.float32)
+
+
+SIDES = (("_L", "_R"), ("_R", "_L"), ("Left", "Right"), ("Right", "Left"))
+# S R S for S = diag(-1, 1, 1) (the image's x mirrored), on the two columns of a 6D rotation
+MIRROR_6D = np.array([1.0, -1.0, -1.0, -1.0, 1.0, 1.0], np.float32)
+MIRROR_X = np.array([-1.0, 1.0], np.float32)
+
+
+def mirror_name(name: str) -> str:
+    """The control of the other side (``eyeBlink_L`` -> ``eyeBlink_R``, ``jawLeft`` -> ``jawRight``)."""
+    for a, b in SIDES:
+        if name.endswith(a):
+            return name[: -len(a)] + b
+    return name
+
+
+def mirror_controls(names: list[str]) -> np.ndarray:
+    """``[C]`` index map: control ``k`` of a mirrored face is control ``map[k]`` of the face."""
+    return np.array([names.index(mirror_name(n)) for n in names])
+
+
+def mirror_crop(x: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A crop ``x [S, S]`` and its landmarks ``[68, 2]`` (crop units, -1..1) mirrored left to right: the
+    points renumbered (the left eye's corner becomes the right eye's) and their x negated."""
+    return np.ascontiguousarray(x[:, ::-1]), pts[list(IBUG68_FLIP)] * MIRROR_X
 
 
 def real_sample(rgb: np.ndarray, pts: np.ndarray, size: int, aug: AugmentConfig,
@@ -235,14 +265,18 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
     model.train()
     n_neg = int(round(cfg.batch * cfg.neg_frac))
     n_real = int(round(cfg.batch * cfg.real_frac)) if real is not None else 0
+    cmap = mirror_controls(tr.names)
     ema: dict[str, float] = {}
     while step < cfg.steps:
         t0 = time.time()
         ids = rng.integers(0, len(tr), cfg.batch - n_neg - n_real)
         batch = [rig_sample(tr, int(i), s, aug, rng) for i in ids]
+        batch = [(*mirror_crop(x, p), w[cmap], r * MIRROR_6D) if rng.random() < cfg.flip else (x, p, w, r)
+                 for x, p, w, r in batch]
         negs = [negative_sample(s, aug, rng, frames, tr, real) for _ in range(n_neg)]
         reals = [real_sample(real[0][j], real[1][j], s, aug, rng) for j in rng.integers(0, len(real[0]), n_real)] \
             if n_real else []
+        reals = [mirror_crop(*b) if rng.random() < cfg.flip else b for b in reals]
         x = torch.from_numpy(np.stack(negs + [b[0] for b in reals] + [b[0] for b in batch]))[:, None]
         y_pts = torch.from_numpy(np.stack([b[1] for b in batch]))
         y_w = torch.from_numpy(np.stack([b[2] for b in batch]))
