@@ -91,6 +91,34 @@ def test_render_landmarks_on_the_face_and_controls_show(mesh, renderer):
     assert abs((lm_b[37, 1] - lm_b[41, 1]) - (lm[37, 1] - lm[41, 1])) < 0.5  # the right eye stays open
 
 
+def test_gaze_turns_the_eyeballs(mesh, renderer):
+    """ICT's eyeLook shapes move only the lids; the renderer turns the eyeballs (render.gaze_angles): the
+    pupils follow eyeLookOut_L + eyeLookIn_R to the subject's left (larger image x) and eyeLookUp up."""
+    from perfcap.face.render import gaze_angles
+
+    def pupils(weights):
+        rgb, alpha, lm = _draw(mesh, renderer, weights)
+        g = rgb.astype(float).mean(2)
+        out = []
+        for eye in (range(36, 42), range(42, 48)):
+            (x0, y0), (x1, y1) = lm[list(eye)].min(0) - 2, lm[list(eye)].max(0) + 2
+            ys, xs = np.mgrid[int(y0):int(y1) + 1, int(x0):int(x1) + 1]
+            box = g[ys, xs]
+            dark = box <= np.percentile(box, 15)  # the iris and pupil are the darkest of the eye's box
+            out.append([xs[dark].mean(), ys[dark].mean()])
+        return np.array(out)
+
+    w = np.zeros(53, np.float32)
+    left = w.copy()
+    left[[mesh.names.index("eyeLookOut_L"), mesh.names.index("eyeLookIn_R")]] = 1.0
+    up = w.copy()
+    up[[mesh.names.index("eyeLookUp_L"), mesh.names.index("eyeLookUp_R")]] = 1.0
+    assert np.allclose(gaze_angles(left, mesh.names), [[30, 0], [30, 0]])  # both eyes turn the same way
+    p0, pl, pu = pupils(w), pupils(left), pupils(up)
+    assert (pl[:, 0] - p0[:, 0] > 1.0).all() and (np.abs(pl[:, 1] - p0[:, 1]) < 1.0).all()
+    assert (p0[:, 1] - pu[:, 1] > 0.5).all()
+
+
 def test_expression_sampler_is_sparse_and_correlated(mesh):
     from perfcap.face.synth import ExpressionSampler
 

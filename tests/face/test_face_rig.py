@@ -216,3 +216,47 @@ def test_a_mirrored_render_gives_the_mirrored_training_sample():
         assert np.abs(xm - xb).mean() < 1e-3 and np.abs(pm - pb).max() < 1e-4
         assert np.abs(ra * rt.MIRROR_6D - rb).max() < 1e-4 and np.array_equal(wa[cmap], wb)
         assert np.abs(ra * rt.MIRROR_6D - ra).max() > 1e-3 or abs(r.pose[i, 0]) < 1  # a turned head changes
+
+
+def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(tmp_path):
+    """``perfcap face train-eyes`` on renders at 288 px, resumed, attached to the shipped rig (its floors
+    measured on the validation renders); the tracker then reads the eye controls with it. A face and its
+    mirror image give the same eye crops, sides swapped (the right eye is mirrored into a left one)."""
+    import torch
+
+    from perfcap.face import eyes as E
+    from perfcap.face.rig import RigTracker, rig_image
+    from perfcap.face.rig_train import load_renders
+
+    tr, va, run, out = tmp_path / "tr", tmp_path / "va", tmp_path / "run", tmp_path / "rig_eyes.pt"
+    assert cli("render", "--n", 8, "--seed", 3, "--size", 288, "-o", tr, "--quiet").returncode == 0
+    assert cli("render", "--n", 4, "--seed", 4, "--size", 288, "-o", va, "--quiet").returncode == 0
+    args = ["train-eyes", tr, "--val", va, "-o", run, "--batch", 8, "--eval-every", 2, "--threads", 1, "--quiet"]
+    r = cli(*args, "--steps", 2)
+    assert r.returncode == 0, r.stderr
+    r = cli(*args, "--steps", 4, "--export", out)
+    assert r.returncode == 0 and "resumed from" in r.stderr, r.stderr
+    pkg = torch.load(out, weights_only=True)
+    assert pkg["format"] == "perfcap-face-rig" and pkg["eyes"]["meta"]["controls"] == E.ALL_NAMES
+    assert len(pkg["eyes"]["meta"]["dead_zone"]) == 14 and pkg["eyes"]["step"] in (2, 4)
+    assert all(v.dtype == torch.float16 for v in pkg["eyes"]["model"].values() if v.is_floating_point())
+    assert out.stat().st_size < DEFAULT_RIG.stat().st_size + 2e6
+
+    v = load_renders([va])
+    img = v.images[0]
+    t = RigTracker(out)
+    assert t.eyes is not None and RigTracker(DEFAULT_RIG).eyes is None
+    w, _, ok = rig_image(img, t)
+    assert ok and np.allclose(w[t.eyes.index], t.eyes.read(img, t.find_still(img)[0]), atol=1e-6)
+
+    from perfcap.face.labels import IBUG68_FLIP
+
+    pts = v.landmarks[0]
+    mirrored = np.stack([img.shape[1] - 1 - pts[:, 0], pts[:, 1]], 1)[list(IBUG68_FLIP)]
+    for a, b in (("L", "R"), ("R", "L")):
+        x = E.eye_input(img, E.eye_crop(pts, a), a, 48)
+        xm = E.eye_input(np.ascontiguousarray(img[:, ::-1]), E.eye_crop(mirrored, b), b, 48)
+        assert np.abs(x - xm).mean() < 0.02
+    c = E.eye_crop(pts, "L")
+    assert np.allclose([c.cx, c.cy], (pts[42] + pts[45]) / 2) and c.size == pytest.approx(
+        E.EYE_MARGIN * np.linalg.norm(pts[45] - pts[42]))

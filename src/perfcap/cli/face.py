@@ -213,6 +213,25 @@ def _train_rig(a: argparse.Namespace) -> int:
     return 0
 
 
+def _train_eyes(a: argparse.Namespace) -> int:
+    from perfcap.face.eyes import EyeTrainConfig, attach_eyes, train_eyes
+    from perfcap.face.model import EyeConfig
+
+    if a.export:
+        check_suffix(a.export, (".pt",))
+        require_file(a.rig)
+    cfg = EyeTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
+                         threads=a.threads, eval_every=a.eval_every, model=EyeConfig(size=a.size))
+    s = train_eyes(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet)
+    best = Path(a.output) / "best.pt"
+    src = best if best.exists() else Path(a.output) / "ckpt.pt"
+    if a.export:
+        attach_eyes(a.rig, src, a.export, a.val)
+        print(f"exported {a.rig} with the eyes of {src} -> {a.export}")
+    print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
+    return 0
+
+
 def _evaluate_rig(a: argparse.Namespace) -> int:
     from perfcap.face.evaluate_rig import CLIPS, evaluate_rig, format_report
 
@@ -238,13 +257,13 @@ def _evaluate_rig(a: argparse.Namespace) -> int:
     return 0
 
 
-def _training_args(q: argparse.ArgumentParser, folder: str, steps: int, batch: int) -> None:
+def _training_args(q: argparse.ArgumentParser, folder: str, steps: int, batch: int, size: int = 96) -> None:
     """The options both face trainings take: checkpoint folder, schedule, size, precision, export."""
     add_output(q, "checkpoint folder (resumes from ckpt.pt there)", default=folder, metavar="FOLDER")
     q.add_argument("--steps", type=int, default=steps, help="training steps")
     q.add_argument("--batch", type=int, default=batch, help="crops per step")
     q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
-    q.add_argument("--size", type=int, default=96, help="crop side in pixels")
+    q.add_argument("--size", type=int, default=size, help="crop side in pixels")
     add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has AMX, else float32)")
     q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
     add_threads(q)
@@ -344,6 +363,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--real-frac", type=float, default=0.2, help="share of each batch from --real-video")
     _training_args(q, "runs/face_rig", steps=5000, batch=96)
     q.set_defaults(func=_train_rig)
+
+    q = fs.add_parser("train-eyes", help="train the eye network of the rig on renders (perfcap face render --size 288)")
+    q.add_argument("renders", nargs="+", help="training folders written by perfcap face render --size 288")
+    q.add_argument("--val", required=True, help="validation folder (picks the checkpoint and the floors)")
+    q.add_argument("--rig", default=str(DEFAULT_RIG), help="with --export: the rig model the eyes join")
+    _training_args(q, "runs/face_eyes", steps=8000, batch=128, size=48)
+    q.set_defaults(func=_train_eyes)
 
     q = fs.add_parser("evaluate-rig", help="rig accuracy: held-out renders, real video and photos vs MediaPipe")
     q.add_argument("--model", default=str(DEFAULT_RIG), help="rig model (default: the shipped models/face/rig.pt)")

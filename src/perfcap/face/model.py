@@ -122,3 +122,36 @@ class RigNet(nn.Module):
         y = self.head(self.body(self.stem(x)))
         k, c = self.cfg.n_points, self.cfg.n_controls
         return (y[:, : 2 * k].reshape(-1, k, 2), y[:, 2 * k], y[:, 2 * k + 1: 2 * k + 1 + c], y[:, -6:])
+
+
+@dataclass
+class EyeConfig:
+    """The eye network: one eye's crop (the subject's left eye, or the right one mirrored) to its controls."""
+
+    n_controls: int = 7  # perfcap.face.eyes.EYE_CONTROLS
+    size: int = 48  # crop side in pixels
+    widths: tuple[int, ...] = (32, 64, 128)
+    stem: int = 16
+    blocks: int = 2
+    hidden: int = 128
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class EyeNet(nn.Module):
+    """Grayscale eye crop ``[B, 1, S, S]`` -> control logits ``[B, C]`` (sigmoid: weights 0..1). The face
+    network sees an eye about 11 px wide in its 96 px crop; this one sees it at about twice that."""
+
+    def __init__(self, cfg: EyeConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.stem, self.body, cin = backbone(cfg.stem, cfg.widths, cfg.blocks)
+        side = -(-cfg.size // 2 ** (len(cfg.widths) + 1))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cin * side * side, cfg.hidden), nn.ReLU(),
+                                  nn.Linear(cfg.hidden, cfg.n_controls))
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.constant_(self.head[-1].bias, -2.0)  # start at weights 0.12, about their mean
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(self.stem(x)))

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perfcap.anim.rotations import euler_to_mat
 from perfcap.config import shared_path
 from perfcap.errors import PerfcapError
 from perfcap.face.ict import RANGES
@@ -33,7 +34,21 @@ PARTS = {
 PART_ALBEDO = {"mouth_socket": (0.12, 0.04, 0.05), "eye_socket": (0.35, 0.18, 0.16), "gums": (0.22, 0.06, 0.07),
                "teeth": (0.75, 0.72, 0.62), "eyeball_L": (0.78, 0.74, 0.70), "eyeball_R": (0.78, 0.74, 0.70)}
 IRIS_DEG, PUPIL_DEG = 32.0, 13.0  # half-angles of the iris and pupil discs seen from the eyeball centre
+# gaze at a weight of 1 (deg): ICT's eyeLook shapes move only the lids; the eyeballs are turned here
+GAZE_DEG = {"In": 30.0, "Out": 30.0, "Up": 25.0, "Down": 30.0}
 SKIN_PARTS = ("face", "head")
+
+
+def gaze_angles(weights: np.ndarray, names: list[str]) -> np.ndarray:
+    """``[2, 2]`` (yaw, pitch) degrees of the left and right eyeballs for ICT weights ``[53]``: yaw > 0 turns
+    the gaze towards the subject's left (+X), pitch > 0 up (+Y). ``eyeLookOut_L`` looks to the subject's
+    left, ``eyeLookOut_R`` to the right (ARKit's convention)."""
+    w = dict(zip(names, np.asarray(weights, float)))
+    out = np.zeros((2, 2))
+    for k, (side, sign) in enumerate((("L", 1.0), ("R", -1.0))):
+        g = {d: w.get(f"eyeLook{d}_{side}", 0.0) * a for d, a in GAZE_DEG.items()}
+        out[k] = sign * (g["Out"] - g["In"]), g["Up"] - g["Down"]
+    return out
 
 
 @dataclass
@@ -77,6 +92,7 @@ class HeadMesh:
         self.brow, self.lip = self._feature_masks()
         self.iris, self.pupil = self._eye_masks()
         self._flat_expr = self.expr.reshape(len(self.expr), -1)
+        self.eyeballs = {side: np.flatnonzero(self.part == list(PARTS).index(f"eyeball_{side}")) for side in "LR"}
         self._flat_id = self.identity.reshape(len(self.identity), len(self.neutral) * 3)
         self._base = np.zeros((len(self.neutral), 3), np.float32)  # the fixed colours of the non-skin parts
         for p, c in PART_ALBEDO.items():
@@ -123,7 +139,15 @@ class HeadMesh:
         v = self.neutral.reshape(-1) + np.asarray(expression, np.float32) @ self._flat_expr
         if identity is not None:
             v = v + np.asarray(identity, np.float32) @ self._flat_id[: len(identity)]
-        return v.reshape(-1, 3)
+        v = v.reshape(-1, 3)
+        for side, (yaw, pitch) in zip("LR", gaze_angles(expression, self.names)):
+            if yaw or pitch:
+                idx = self.eyeballs[side]
+                e = v[idx]
+                c = (e.min(0) + e.max(0)) / 2
+                r = euler_to_mat(np.deg2rad(np.array([yaw, -pitch, 0.0])), "YXZ").astype(np.float32)
+                v[idx] = (e - c) @ r.T + c
+        return v
 
     def albedo(self, skin_rgb: np.ndarray, brow_rgb: np.ndarray, lip_rgb: np.ndarray,
                iris_rgb: np.ndarray, mottle: np.ndarray | None = None, hair_rgb: np.ndarray | None = None,

@@ -123,6 +123,12 @@ class RigTracker(Tracker):
             self.net = torch.jit.freeze(torch.jit.trace(self.model.eval(), x))
             for _ in range(3):
                 self.net(x)
+        # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes)
+        self.eyes = None
+        if "eyes" in self.pkg and self.names:
+            from perfcap.face.eyes import EyeReader
+
+            self.eyes = EyeReader(self.pkg["eyes"], self.names, Path(model_path))
         self.last: tuple[np.ndarray, np.ndarray, Crop] | None = None
 
     def infer(self, rgb: np.ndarray, crop: Crop) -> tuple[np.ndarray, float]:
@@ -130,10 +136,13 @@ class RigTracker(Tracker):
         x = torch.from_numpy(normalize(cv2.cvtColor(warp(rgb, m, self.size), cv2.COLOR_RGB2GRAY)))[None, None]
         with torch.inference_mode():
             p, logit, wl, rot = self.net(x)
-        q = (p[0].numpy() + 1) * (0.5 * (self.size - 1))
+        q = from_crop((p[0].numpy() + 1) * (0.5 * (self.size - 1)), m)
         w = torch.sigmoid(wl[0]).numpy()
-        self.last = (w if self.floor is None else dead_zone(w, self.floor), rot[0].numpy(), crop)
-        return from_crop(q, m), 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
+        w = w if self.floor is None else dead_zone(w, self.floor)
+        if self.eyes is not None:
+            w[self.eyes.index] = self.eyes.read(rgb, q)
+        self.last = (w, rot[0].numpy(), crop)
+        return q, 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
 
     def acquire(self, rgb: np.ndarray) -> tuple[Crop | None, np.ndarray | None, float]:
         """The landmark tracker's search, then a check that the face stays a face when its crop moves: the

@@ -36,17 +36,16 @@ from perfcap.face.labels import IBUG68_FLIP
 from perfcap.face.model import RigConfig, RigNet, n_params
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
-from perfcap.face.train import _lr, export_model, load_net, progress_bar, resume_from, save_checkpoint
+from perfcap.face.train import (Schedule, _lr, begin_training, descend, export_model, load_net, progress_bar,
+                               save_checkpoint)
 from perfcap.modelfile import plain
 
 
 @dataclass
-class RigTrainConfig:
+class RigTrainConfig(Schedule):
     steps: int = 5000
     batch: int = 96
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    warmup: int = 200
+    threads: int = 2
     neg_frac: float = 0.15
     w_points: float = 1.0
     # x10: at 1 the landmarks and rotation (large, early errors) drove the shared features and the weights
@@ -59,11 +58,6 @@ class RigTrainConfig:
     # reads a face and its mirror image alike (averaging the two readings had cut validation's rotation
     # error by a tenth, scripts/face_flip_diagnosis.py)
     flip: float = 0.5
-    bf16: bool = True
-    seed: int = 0
-    eval_every: int = 500
-    ckpt_every: int = 250
-    threads: int = 2
     model: RigConfig = field(default_factory=RigConfig)
 
 
@@ -97,6 +91,14 @@ def load_renders(folders: list[str | os.PathLike]) -> Renders:
     names = [str(n) for n in parts[0]["names"]]
     cat = {k: np.concatenate([z[k] for z in parts]) for k in ("images", "landmarks", "weights", "pose", "camera")}
     return Renders(names=names, **cat)
+
+
+def render_sets(train_dirs: list, val_dir: str | os.PathLike) -> tuple[Renders, Renders]:
+    """The training renders (all ``train_dirs``) and the validation ones."""
+    tr, va = load_renders(train_dirs), load_renders([val_dir])
+    if len(tr) == 0:
+        raise PerfcapError("no training renders")
+    return tr, va
 
 
 def window_cam(cam_row: np.ndarray, size: int) -> Camera:
@@ -237,22 +239,15 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tr, va = load_renders(train_dirs), load_renders([val_dir])
-    if len(tr) == 0:
-        raise PerfcapError("no training renders")
+    tr, va = render_sets(train_dirs, val_dir)
     frames = []
     if real_backgrounds:
         from perfcap.face.synth import franck_backgrounds
 
         frames = franck_backgrounds()
     model = RigNet(cfg.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    step, best, history, t_spent = 0, float("inf"), [], 0.0
     ck = out / "ckpt.pt"
-    if resume and ck.exists():
-        step, best, history, t_spent = resume_from(ck, model, opt, rng, "a perfcap face rig training checkpoint")
+    opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, "a perfcap face rig training checkpoint")
     aug = AugmentConfig()
     s = cfg.model.size
     meta = {"train": [str(d) for d in train_dirs], "val": str(val_dir), "train_renders": len(tr),
@@ -299,10 +294,7 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
             losses["real_points"] = (p_real[:, 17:] - y_real[:, 17:]).abs().mean()
         loss = (cfg.w_points * (losses["points"] + losses.get("real_points", 0.0)) + cfg.w_weights * losses["weights"]
                 + cfg.w_rotation * losses["rotation"] + cfg.w_face * losses["face"])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
+        descend(model, opt, loss)
         step += 1
         t_spent += time.time() - t0
         for k, v in losses.items():
@@ -350,7 +342,12 @@ def calibrate(model: RigNet, r: Renders) -> np.ndarray:
         batch = [rig_sample(r, i, model.cfg.size, None, rng) for i in range(i0, min(len(r), i0 + 128))]
         _, _, wl, _ = model(torch.from_numpy(np.stack([b[0] for b in batch]))[:, None])
         ws.append(torch.sigmoid(wl.float()).numpy())
-    w, t = np.concatenate(ws), r.weights[: len(r)]
+    return floors(np.concatenate(ws), r.weights[: len(r)])
+
+
+def floors(w: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Per control, the floor ``[C]`` (from :data:`DEAD_ZONES`) that minimises the mean absolute error of
+    readings ``w [N, C]`` against the truth ``t [N, C]``."""
     err = np.stack([np.abs(dead_zone(w, np.full(w.shape[1], a)) - t).mean(0) for a in DEAD_ZONES])
     return DEAD_ZONES[err.argmin(0)].astype(np.float32)
 

@@ -39,19 +39,26 @@ def time_split(n_frames: int) -> dict[str, tuple[int, int]]:
 
 
 @dataclass
-class TrainConfig:
+class Schedule:
+    """What every face training shares: steps, batch, AdamW with a warm-up and a cosine (:func:`_lr`),
+    precision, seed, how often it validates and checkpoints, threads."""
+
     steps: int = 6000
     batch: int = 64
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup: int = 200
-    neg_frac: float = 0.15  # share of each batch that holds no face
-    augment: bool = True
     bf16: bool = True  # bfloat16 autocast for the forward/backward (fp32 master weights)
     seed: int = 0
     eval_every: int = 500
     ckpt_every: int = 250
     threads: int = 1
+
+
+@dataclass
+class TrainConfig(Schedule):
+    neg_frac: float = 0.15  # share of each batch that holds no face
+    augment: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
 
 
@@ -133,17 +140,31 @@ def progress_bar(total: int | None, desc: str, initial: int = 0, **kw):
                 mininterval=1.0 if sys.stderr.isatty() else 30.0, **kw)
 
 
-def resume_from(ck: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
-                what: str) -> tuple[int, float, list, float]:
-    """Load a training checkpoint's model, optimiser and RNG states in place; ``(step, best, history,
-    seconds trained)``."""
+def descend(model: torch.nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float = 5.0) -> None:
+    """One optimiser step on ``loss``, the gradient's norm clipped at ``clip``."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    opt.step()
+
+
+def begin_training(model: torch.nn.Module, cfg: Schedule, ck: Path, resume: bool, what: str
+          ) -> tuple[torch.optim.Optimizer, np.random.Generator, int, float, list, float]:
+    """The optimiser (AdamW) and the draws (seeded) of a training, resumed from the checkpoint ``ck`` when
+    ``resume`` and it exists (the model's, optimiser's and RNG states loaded in place): ``(optimiser, rng,
+    step, best validation score, history, seconds trained)``."""
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    if not (resume and ck.exists()):
+        return opt, rng, 0, float("inf"), [], 0.0
     st = load_checkpoint(ck, what)
     model.load_state_dict(st["model"])
     opt.load_state_dict(st["opt"])
     rng.bit_generator.state = st["rng"]
     torch.set_rng_state(st["torch_rng"])
     print(f"resumed from {ck} at step {st['step']}", file=sys.stderr)
-    return st["step"], st["best"], st["history"], st.get("time_s", 0.0)
+    return opt, rng, st["step"], st["best"], st["history"], st.get("time_s", 0.0)
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
@@ -200,13 +221,8 @@ def train(
     if start is not None:
         model.load_state_dict(start.state_dict())  # float32 copies (a shipped model stores fp16)
         del start
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    step, best, history, t_spent = 0, float("inf"), [], 0.0
     ck = out / "ckpt.pt"
-    if resume and ck.exists():
-        step, best, history, t_spent = resume_from(ck, model, opt, rng, "a perfcap face training checkpoint")
+    opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, "a perfcap face training checkpoint")
     aug = AugmentConfig() if cfg.augment else AugmentConfig.off()
     s = cfg.model.size
     meta = {"video": Path(video).name, "n_frames": n_frames, "split": sp, "train_frames": len(tr.frames),
@@ -242,10 +258,7 @@ def train(
         l_pts = (pred[n_neg:] - y[n_neg:]).abs().mean()
         l_face = F.binary_cross_entropy_with_logits(logit, is_face)
         loss = l_pts + 0.05 * l_face
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
+        descend(model, opt, loss)
         step += 1
         t_spent += time.time() - t0
         lp = float(l_pts.detach())
