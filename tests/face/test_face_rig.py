@@ -147,6 +147,7 @@ def test_shipped_rig_model_loads_and_is_small():
     assert DEFAULT_RIG.stat().st_size < 50e6
     model, pkg = load_rig(DEFAULT_RIG)
     assert pkg["format"] == "perfcap-face-rig" and len(pkg["meta"]["names"]) == 53
+    assert len(pkg["eyes"]["meta"]["dead_zone"]) == 14  # the eyes read by their own network
     assert (REPO_ROOT / "models" / "face" / "rig.card.md").exists()
 
 
@@ -240,12 +241,15 @@ def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(t
     assert pkg["format"] == "perfcap-face-rig" and pkg["eyes"]["meta"]["controls"] == E.ALL_NAMES
     assert len(pkg["eyes"]["meta"]["dead_zone"]) == 14 and pkg["eyes"]["step"] in (2, 4)
     assert all(v.dtype == torch.float16 for v in pkg["eyes"]["model"].values() if v.is_floating_point())
-    assert out.stat().st_size < DEFAULT_RIG.stat().st_size + 2e6
+    assert out.stat().st_size < 50e6
 
     v = load_renders([va])
     img = v.images[0]
     t = RigTracker(out)
-    assert t.eyes is not None and RigTracker(DEFAULT_RIG).eyes is None
+    assert t.eyes is not None
+    bare = {k: v for k, v in pkg.items() if k != "eyes"}
+    torch.save(bare, tmp_path / "bare.pt")
+    assert RigTracker(tmp_path / "bare.pt").eyes is None  # a rig file without eyes reads them from the face
     w, _, ok = rig_image(img, t)
     assert ok and np.allclose(w[t.eyes.index], t.eyes.read(img, t.find_still(img)[0]), atol=1e-6)
 
