@@ -25,6 +25,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--method", default="cnn", choices=["cnn", "fit"])
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--no-eyes", action="store_true", help="the face network's own eye readings (perfcap face rig --no-eyes)")
     a = ap.parse_args()
     video = shared_path("data", "face", "franck.mp4")
     s0 = time_split(4800)["test"][0]
@@ -33,10 +34,10 @@ def main() -> None:
         best, best_cpu = 0.0, 0.0
         for _ in range(a.repeat):
             t, c = time.perf_counter(), time.process_time()
-            r = rig_video(video, a.model, method=a.method, start=s0, stop=s0 + a.frames, threads=th)
+            r = rig_video(video, a.model, method=a.method, start=s0, stop=s0 + a.frames, threads=th, eyes=not a.no_eyes)
             wall, cpu = time.perf_counter() - t, time.process_time() - c
             best, best_cpu = max(best, len(r.frames) / wall), max(best_cpu, len(r.frames) / cpu)
-        print(f"face rig --method {a.method}, threads {th}: {best:.0f} frames/s wall (model load included), "
+        print(f"face rig --method {a.method}{' --no-eyes' if a.no_eyes else ''}, threads {th}: {best:.0f} frames/s wall (model load included), "
               f"{best_cpu:.0f} frames per CPU-second; found {int(r.found.sum())}/{len(r.frames)}")
 
 

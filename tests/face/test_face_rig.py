@@ -264,3 +264,27 @@ def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(t
     c = E.eye_crop(pts, "L")
     assert np.allclose([c.cx, c.cy], (pts[42] + pts[45]) / 2) and c.size == pytest.approx(
         E.EYE_MARGIN * np.linalg.norm(pts[45] - pts[42]))
+
+
+def test_rig_reads_the_eyes_with_the_eye_network_unless_told_not_to(rig_json, tmp_path, franck):
+    """``--no-eyes``: the face network's own eye readings (faster); the other controls and the head rotation
+    are the same frame for frame. On franck's test split the eye network's blinks follow MediaPipe's."""
+    from perfcap.face.reference import shipped
+
+    c, _ = rig_json
+    out = tmp_path / "no_eyes.json"
+    r = cli("rig", franck, "-o", out, "--start", STRETCH[0], "--max-frames", STRETCH[1] - STRETCH[0], "--quiet",
+            "--threads", 1, "--no-eyes")
+    assert r.returncode == 0, r.stderr
+    n = read(out)
+    assert n.names == c.names
+    eye = [k for k, name in enumerate(c.names) if name.startswith("eye")]
+    rest = [k for k, name in enumerate(c.names) if not name.startswith("eye") and not name.startswith("headX")
+            and name not in ("headY", "headZ")]  # the translation's model face blinks with the weights
+    assert len(eye) == 14 and np.array_equal(c.values[:, rest], n.values[:, rest])
+    assert np.abs(c.values[:, eye] - n.values[:, eye]).mean() > 0.01
+    ref = shipped("franck_mediapipe")
+    frames = np.arange(*STRETCH)
+    for side in ("Left", "Right"):
+        blink = ref.scores[frames, ref.names.index(f"eyeBlink{side}")].astype(float)
+        assert pearson(c[f"eyeBlink{side}"], blink) > max(0.8, pearson(n[f"eyeBlink{side}"], blink))

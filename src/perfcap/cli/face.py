@@ -169,7 +169,8 @@ def _rig(a: argparse.Namespace) -> int:
         require_path(a.landmarks)
         lab = load_labels(a.landmarks)
     res = rig_video(a.video, a.model, method=a.method, smooth=a.smooth, start=a.start, stop=_stop(a),
-                    threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score)
+                    threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score,
+                    eyes=not a.no_eyes)
     fmt = SUFFIX_FORMATS[next(x for x in SUFFIX_FORMATS if a.output.lower().endswith(x))]
     if fmt in ("gltf", "usd", "fbx"):  # the ICT head, its 53 shapes animated (the pose stays in the curves)
         write_head(res.to_curves("ict"), a.output, fmt, inputs=[a.video, a.model])
@@ -349,6 +350,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--smooth", type=float, default=1.0, help="one-euro filter strength (0: off)")
     q.add_argument("--min-score", type=float, default=0.9, help="face score below this marks a frame lost")
     q.add_argument("--names", default="arkit", choices=["arkit", "ict"], help="control names in the output")
+    q.add_argument("--no-eyes", action="store_true",
+                   help="read the eyes with the face network, not the eye network (about 1.5x faster, cruder eyes)")
     _range_args(q)
     add_threads(q)
     q.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -108,7 +108,8 @@ class RigTracker(Tracker):
     """The rig network plus tracking state. :meth:`infer` (one crop) returns landmarks and face score like
     the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
 
-    def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE):
+    def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE,
+                 eyes: bool = True):
         torch.set_num_threads(threads)
         self.model, self.pkg = load_rig(model_path)
         self.model_path = str(model_path)
@@ -123,9 +124,10 @@ class RigTracker(Tracker):
             self.net = torch.jit.freeze(torch.jit.trace(self.model.eval(), x))
             for _ in range(3):
                 self.net(x)
-        # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes)
+        # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes);
+        # ``eyes=False`` reads them from the face network (faster: the eye network is 2 ms of 7 a frame)
         self.eyes = None
-        if "eyes" in self.pkg and self.names:
+        if eyes and "eyes" in self.pkg and self.names:
             from perfcap.face.eyes import EyeReader
 
             self.eyes = EyeReader(self.pkg["eyes"], self.names, Path(model_path))
@@ -194,11 +196,13 @@ def model_landmarks(weights: np.ndarray) -> np.ndarray:
 
 def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, method: str = "cnn",
               smooth: float = 1.0, camera: Camera | None = None, start: int = 0, stop: int | None = None,
-              threads: int = 1, landmarks=None, progress: bool = False, min_score: float = MIN_SCORE) -> RigResult:
+              threads: int = 1, landmarks=None, progress: bool = False, min_score: float = MIN_SCORE,
+              eyes: bool = True) -> RigResult:
     """Rig controls for frames ``start .. stop-1`` of ``video`` (see the module docstring).
 
     ``landmarks``: for ``method="fit"``, a :class:`perfcap.face.labels.Labels` of the video (e.g. from
-    ``perfcap face track``) to fit instead of the rig network's own landmarks."""
+    ``perfcap face track``) to fit instead of the rig network's own landmarks. ``eyes``: read the eyes
+    with the model file's eye network, if it has one (the fit never uses it: it sees only landmarks)."""
     if method not in ("cnn", "fit"):
         raise PerfcapError(f"unknown rig method {method!r} (cnn, fit)")
     if landmarks is not None and landmarks.points.shape[1] != 68:
@@ -206,7 +210,7 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
                            f"{landmarks.points.shape[1]}")
     info = video_info(video)
     cam = camera or Camera.default(info.width, info.height)
-    tr = RigTracker(model, threads=threads, min_score=min_score)
+    tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and method == "cnn")
     names = tr.names or _basis().names
     cap = max(16, (stop or info.n_frames or 0) - start)
     idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
