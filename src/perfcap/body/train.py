@@ -35,21 +35,16 @@ from perfcap.modelfile import load_checkpoint, plain
 
 
 @dataclass
-class TrainConfig:
+class Run:
+    """What the body trainings share: the data and its split, the schedule :func:`lr_at` reads,
+    checkpoints, logging, validation, precision and threads."""
+
     database: str = "cache/bandai.npz"  # from 'perfcap body prepare'
-    layout: str = ""  # empty: the default layout
     out_dir: str = "runs/body"
     steps: int = 20000
-    batch: int = 256
     lr: float = 1e-3
     lr_min: float = 2e-5
     warmup: int = 500
-    weight_decay: float = 1e-5  # L2 regularization of the weights (Adam's weight_decay adds it to the grad)
-    amsgrad: bool = True
-    width: int = 2048
-    blocks: int = 2
-    rot_weight_cm: float = 10.0  # cm of position error that one unit of rotation-matrix error costs
-    joint_weights: dict = field(default_factory=dict)  # joint name -> loss weight (default 1)
     bf16: bool = True
     seed: int = 0
     val_fraction: float = 0.05
@@ -59,8 +54,27 @@ class TrainConfig:
     checkpoint_every: int = 1000
     log_every: int = 50
     val_batches: int = 8
-    norm_batches: int = 64
     threads: int = 0  # torch threads per process, 0: leave as is
+
+    @classmethod
+    def load(cls, path: str | os.PathLike):
+        """The config of a TOML file of this class's keys."""
+        from perfcap.anim.io import read_document, settings_from
+
+        return settings_from(cls, read_document(path, "a TOML training config"), str(path))
+
+
+@dataclass
+class TrainConfig(Run):
+    layout: str = ""  # empty: the default layout
+    batch: int = 256
+    weight_decay: float = 1e-5  # L2 regularization of the weights (Adam's weight_decay adds it to the grad)
+    amsgrad: bool = True
+    width: int = 2048
+    blocks: int = 2
+    rot_weight_cm: float = 10.0  # cm of position error that one unit of rotation-matrix error costs
+    joint_weights: dict = field(default_factory=dict)  # joint name -> loss weight (default 1)
+    norm_batches: int = 64
     # Training distribution of actors and marker placements (see perfcap.body.synth); wider than the
     # defaults makes the solver hold on other studios' placements and actors.
     build_sigma: float = 0.10
@@ -82,12 +96,6 @@ class TrainConfig:
     first_pass: str = ""
     config_sets: int = 32
     config_net_share: float = 1.0
-
-    @staticmethod
-    def load(path: str | os.PathLike) -> "TrainConfig":
-        from perfcap.anim.io import read_document, settings_from
-
-        return settings_from(TrainConfig, read_document(path, "a TOML training config"), str(path))
 
 
 def _resolve(path: str) -> Path:

@@ -22,39 +22,25 @@ from perfcap.body.config_net import ConfigNet, ConfigNetConfig, frame_features
 from perfcap.body.solve import all_joints, load_solver, remove_outliers, run_network
 from perfcap.body.data import load_database, split_groups
 from perfcap.body.frame import fit_frame
-from perfcap.body.train import TrainConfig, _resolve, lr_at, make_stream  # lr_at: the same schedule fields
+from perfcap.body.train import Run, TrainConfig, _resolve, lr_at, make_stream
 from perfcap.errors import PerfcapError
 from perfcap.modelfile import build_model, load_checkpoint, plain
 
 
 @dataclass
-class ConfigNetTrainConfig:
-    database: str = "cache/bandai.npz"
+class ConfigNetTrainConfig(Run):
     solver: str = ""  # the solver whose first pass the features come from (empty: the shipped one)
     out_dir: str = "runs/body-config-net"
     steps: int = 6000
     sets: int = 32  # actors per batch
     frames: int = 64  # frames of one take per actor
-    lr: float = 1e-3
-    lr_min: float = 2e-5
     warmup: int = 200
     width: int = 512
     frame_layers: int = 3
     head_layers: int = 2
-    bf16: bool = True
-    seed: int = 0  # also the split's (the solver's split: the same held-out takes)
-    val_fraction: float = 0.05
-    test_fraction: float = 0.05
+    test_fraction: float = 0.05  # seed, val_fraction and this: the solver's split (the same held-out takes)
     checkpoint_every: int = 500
     log_every: int = 100
-    val_batches: int = 8
-    threads: int = 0
-
-    @staticmethod
-    def load(path) -> "ConfigNetTrainConfig":
-        from perfcap.anim.io import read_document, settings_from
-
-        return settings_from(ConfigNetTrainConfig, read_document(path, "a TOML training config"), str(path))
 
 
 class Batches:

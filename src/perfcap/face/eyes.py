@@ -14,25 +14,25 @@ network's landmark error, and the tracker's appearance changes (:mod:`perfcap.fa
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from perfcap.anim.io import atomic_path, write_text_atomic
+from perfcap.anim.io import atomic_path
 from perfcap.errors import PerfcapError
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_matrix, warp
-from perfcap.face.model import EyeConfig, EyeNet, n_params
+from perfcap.face.model import EyeConfig, EyeNet
 from perfcap.face.rig_train import Renders, dead_zone, floors, load_renders, render_sets
-from perfcap.face.train import Schedule, _lr, begin_training, descend, progress_bar, save_checkpoint
-from perfcap.modelfile import build_model, config_from, load_checkpoint, plain
+from perfcap.face.train import (Schedule, _lr, begin_training, descend, finish_training, net_from, progress_bar,
+                               save_checkpoint, shipped_weights)
+from perfcap.modelfile import load_checkpoint, plain
 
 EYE_CONTROLS = ("eyeBlink", "eyeLookDown", "eyeLookIn", "eyeLookOut", "eyeLookUp", "eyeSquint", "eyeWide")
 SIDES = "LR"  # the subject's left eye (iBUG 42-47, the image's right for a camera facing them), then right
@@ -109,12 +109,9 @@ def truth(r: Renders) -> np.ndarray:
     return np.concatenate([r.weights[:, cols["L"]], r.weights[:, cols["R"]]], 1)
 
 
-def validate(model: EyeNet, r: Renders, floor: np.ndarray | None = None) -> dict:
-    """MAE over the 14 eye controls and per control on renders ``r`` (true-landmark crops)."""
-    w = read_renders(model, r)
-    if floor is not None:
-        w = dead_zone(w, floor)
-    err = np.abs(w - truth(r)).mean(0)
+def validate(model: EyeNet, r: Renders) -> dict:
+    """MAE over the 14 eye controls and per control on renders ``r`` (true-landmark crops, no floors)."""
+    err = np.abs(read_renders(model, r) - truth(r)).mean(0)
     model.train()
     return {"eye_mae": float(err.mean()), "per_control": {n: round(float(e), 4) for n, e in zip(ALL_NAMES, err)}}
 
@@ -171,20 +168,15 @@ def train_eyes(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.P
                 save_checkpoint(out / "best.pt", model, opt, rng, cfg, meta, step, best, history, t_spent)
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save_checkpoint(ck, model, opt, rng, cfg, meta, step, best, history, t_spent)
-    if bar is not None:
-        bar.close()
-    summary = {"steps": step, "best_val_eye_mae": best, "train_time_s": round(t_spent, 1), "history": history,
-               "params": n_params(model), "config": asdict(cfg), "meta": meta}
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
-    return summary
+    return finish_training(out, bar, model, cfg, meta, step, {"best_val_eye_mae": best}, history, t_spent)
 
 
 def load_eyes(doc: dict, p: Path) -> EyeNet:
     """The eye network of a model file's ``eyes`` entry (or of an eye training checkpoint)."""
-    cfg = config_from(EyeConfig, doc.get("model_config"), p, WHAT)
-    if cfg.size < 2 ** (len(cfg.widths) + 1) or cfg.n_controls != len(EYE_CONTROLS):
-        raise PerfcapError(f"{p}: not {WHAT} (config out of range: {cfg})")
-    return build_model(lambda: EyeNet(cfg), doc.get("model"), p, WHAT)
+    model = net_from(doc, p, EyeNet, EyeConfig, WHAT)
+    if model.cfg.n_controls != len(EYE_CONTROLS):
+        raise PerfcapError(f"{p}: not {WHAT} ({model.cfg.n_controls} controls an eye, not {len(EYE_CONTROLS)})")
+    return model
 
 
 def attach_eyes(rig: str | os.PathLike, eye_ckpt: str | os.PathLike, out: str | os.PathLike,
@@ -193,8 +185,7 @@ def attach_eyes(rig: str | os.PathLike, eye_ckpt: str | os.PathLike, out: str | 
     ``half``) and its per-control floors, measured on the validation renders ``val_dir`` as shipped."""
     pkg = load_checkpoint(rig, "a perfcap face rig model")
     st = load_checkpoint(eye_ckpt, WHAT + " training checkpoint")
-    sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
-    doc = {"format": "perfcap-face-eyes", "model": sd, "model_config": st["model_config"], "step": st["step"],
+    doc = {"format": "perfcap-face-eyes", "model": shipped_weights(st["model"], half), "model_config": st["model_config"], "step": st["step"],
            "train_time_s": st.get("time_s"), "history": st["history"],
            "meta": {**st["meta"], "controls": ALL_NAMES}}
     model = load_eyes(doc, Path(eye_ckpt))

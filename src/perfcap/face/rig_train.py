@@ -16,28 +16,27 @@ Checkpoints hold tensors and plain data only (``ckpt.pt`` every ``ckpt_every`` s
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from perfcap.anim.io import atomic_path, read_npz, write_text_atomic
+from perfcap.anim.io import atomic_path, read_npz
 from perfcap.anim.rotations import mat_angle, sixd_to_mat
 from perfcap.errors import PerfcapError, no_such
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, to_crop, warp
 from perfcap.face.labels import IBUG68_FLIP
-from perfcap.face.model import RigConfig, RigNet, n_params
+from perfcap.face.model import RigConfig, RigNet
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
-from perfcap.face.train import (Schedule, _lr, begin_training, descend, export_model, load_net, progress_bar,
-                               save_checkpoint)
+from perfcap.face.train import (Schedule, _lr, begin_training, descend, export_model, finish_training, load_net,
+                               progress_bar, save_checkpoint)
 from perfcap.modelfile import plain
 
 
@@ -313,12 +312,7 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
                 save(out / "best.pt")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save(ck)
-    if bar is not None:
-        bar.close()
-    summary = {"steps": step, "best_val_score": best, "train_time_s": round(t_spent, 1), "history": history,
-               "params": n_params(model), "config": asdict(cfg), "meta": meta}
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
-    return summary
+    return finish_training(out, bar, model, cfg, meta, step, {"best_val_score": best}, history, t_spent)
 
 
 DEAD_ZONES = np.linspace(0.0, 0.3, 31)

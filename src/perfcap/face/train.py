@@ -275,9 +275,16 @@ def train(
                 save(out / "best.pt")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save(ck)
+    return finish_training(out, bar, model, cfg, meta, step, {"best_val_nme": best}, history, t_spent)
+
+
+def finish_training(out: Path, bar, model: torch.nn.Module, cfg: Schedule, meta: dict, step: int, best: dict,
+                    history: list, t_spent: float) -> dict:
+    """Close the progress bar and write ``out/summary.json``: steps, ``best`` (its validation score under
+    the training's own name), time, history, parameters, config, metadata. Returns the summary."""
     if bar is not None:
         bar.close()
-    summary = {"steps": step, "best_val_nme": best, "train_time_s": round(t_spent, 1), "history": history,
+    summary = {"steps": step, **best, "train_time_s": round(t_spent, 1), "history": history,
                "params": n_params(model), "config": asdict(cfg), "meta": meta}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
     return summary
@@ -287,12 +294,16 @@ def export_model(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = T
                  fmt: str = "perfcap-face-model", what: str = "a perfcap face training checkpoint") -> Path:
     """Write the shipped form of a checkpoint: weights (fp16 when ``half``), model config, metadata."""
     st = load_checkpoint(ckpt, what)
-    sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
-    pkg = {"format": fmt, "version": 1, "model": sd, "model_config": st["model_config"],
+    pkg = {"format": fmt, "version": 1, "model": shipped_weights(st["model"], half), "model_config": st["model_config"],
            "meta": st["meta"], "step": st["step"], "train_time_s": st.get("time_s"), "history": st["history"]}
     with atomic_path(out, [ckpt]) as tmp:
         torch.save(plain(pkg), tmp)
     return Path(out)
+
+
+def shipped_weights(state: dict, half: bool = True) -> dict:
+    """A state dict as shipped: floating-point tensors in fp16 when ``half``."""
+    return {k: (v.half() if half and v.is_floating_point() else v) for k, v in state.items()}
 
 
 def load_net(path: str | os.PathLike, net, config_cls, what: str) -> tuple[torch.nn.Module, dict]:
@@ -301,14 +312,20 @@ def load_net(path: str | os.PathLike, net, config_cls, what: str) -> tuple[torch
     p = Path(path)
     if not p.exists():
         raise no_such(p, hint=what)
+    st = load_checkpoint(p, what)  # tensors and plain data: no code runs on load
+    return net_from(st, p, net, config_cls, what), st
+
+
+def net_from(doc: dict, p: Path, net, config_cls, what: str) -> torch.nn.Module:
+    """``net(config)`` from a loaded model entry ``doc`` (``model_config``, ``model``) of the file ``p``, in
+    eval mode, float32; configs whose sizes cannot build a network are refused."""
     from perfcap.modelfile import build_model, config_from
 
-    st = load_checkpoint(p, what)  # tensors and plain data: no code runs on load
-    cfg = config_from(config_cls, st.get("model_config"), p, what)
+    cfg = config_from(config_cls, doc.get("model_config"), p, what)
     sizes = [v for v in vars(cfg).values() if isinstance(v, int)] + list(cfg.widths)
     if cfg.size < 2 ** (len(cfg.widths) + 1) or min(sizes) < 1:
         raise PerfcapError(f"{p}: not {what} (config out of range: {cfg})")
-    return build_model(lambda: net(cfg), st.get("model"), p, what), st
+    return build_model(lambda: net(cfg), doc.get("model"), p, what)
 
 
 def load_model(path: str | os.PathLike) -> tuple[LandmarkNet, dict]:
