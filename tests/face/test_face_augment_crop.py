@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from perfcap.face.augment import CONDITIONS, AugmentConfig, condition, jitter_crop, photometric
 from perfcap.face.crop import Crop, CropStabilizer, crop_from_points, crop_matrix, from_crop, to_crop, warp
@@ -71,3 +72,12 @@ def test_stabilizer_holds_still_crop():
     assert np.ptp(xs) < 1e-9  # noise inside the dead zone does not move the crop
     moved = st.update(Crop(130, 120, 180, 0))
     assert moved.cx > 110
+
+
+def test_stabilizer_never_hands_out_its_own_state():
+    """A crop it returned stays as it was: ``rig_video`` keeps each frame's crop for the head pose it fits
+    later, and the first crop after a reset was once the state itself, moved by the next update."""
+    st = CropStabilizer()
+    first = st.update(Crop(100, 120, 180, 0.0))
+    second = st.update(Crop(140, 120, 180, 0.0))
+    assert (first.cx, second.cx) == (100, pytest.approx(124))

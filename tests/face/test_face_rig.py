@@ -7,6 +7,7 @@ import sys
 
 import cv2
 import numpy as np
+import torch
 import pytest
 
 from perfcap.anim.curves import read
@@ -141,7 +142,7 @@ def test_hold_lost_and_blink_events():
     assert m["precision"] == 0.5 and m["recall"] == 0.5 and m["n_ref"] == 2
 
 
-def test_shipped_rig_model_loads_and_is_small():
+def test_shipped_rig_model_loads_and_is_small(tmp_path):
     from perfcap.face.rig_train import load_rig
 
     assert DEFAULT_RIG.stat().st_size < 50e6
@@ -149,6 +150,15 @@ def test_shipped_rig_model_loads_and_is_small():
     assert pkg["format"] == "perfcap-face-rig" and len(pkg["meta"]["names"]) == 53
     assert len(pkg["eyes"]["meta"]["dead_zone"]) == 14  # the eyes read by their own network
     assert (REPO_ROOT / "models" / "face" / "rig.card.md").exists()
+    # the network owns its weights: training it leaves the loaded file's tensors as they were (a float32
+    # file, whose tensors the network could take as they are)
+    torch.save({**pkg, "model": {k: v.float() for k, v in pkg["model"].items()}}, tmp_path / "rig32.pt")
+    model, pkg = load_rig(tmp_path / "rig32.pt")
+    p = next(model.parameters())
+    before = pkg["model"]["stem.0.weight"].clone()
+    with torch.no_grad():
+        p.add_(1.0)
+    assert p.dtype == torch.float32 and torch.equal(pkg["model"]["stem.0.weight"], before)
 
 
 def test_train_rig_trains_resumes_and_exports(tmp_path):
@@ -186,6 +196,20 @@ def test_a_face_lost_for_a_stretch_is_marked_and_found_again(tmp_path, franck):
     assert r.returncode == 0, r.stderr
     found = read(out)["found"]
     assert found[:6].all() and not found[6:12].any() and found[13:].all()  # re-acquired within a frame
+
+
+def test_renders_of_two_sizes_train_together(tmp_path):
+    """A folder rendered at twice the size is brought to the first folder's: the same faces (same seed) then
+    have the same landmarks and camera, and nearly the same pixels."""
+    from perfcap.face.rig_train import load_renders
+
+    for size in (144, 288):
+        assert cli("render", "--n", 2, "--seed", 3, "--size", size, "-o", tmp_path / str(size), "--quiet").returncode == 0
+    small, both = load_renders([tmp_path / "144"]), load_renders([tmp_path / "144", tmp_path / "288"])
+    assert both.images.shape == (4, 144, 144, 3)
+    assert np.allclose(both.landmarks[2:], small.landmarks, atol=1e-3)
+    assert np.allclose(both.camera[2:], small.camera, atol=1e-3)
+    assert np.abs(both.images[2:].astype(float) - small.images).mean() < 4.0
 
 
 def test_a_mirrored_render_gives_the_mirrored_training_sample():
@@ -264,6 +288,34 @@ def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(t
     c = E.eye_crop(pts, "L")
     assert np.allclose([c.cx, c.cy], (pts[42] + pts[45]) / 2) and c.size == pytest.approx(
         E.EYE_MARGIN * np.linalg.norm(pts[45] - pts[42]))
+
+
+def test_the_eyes_read_many_frames_at_once_as_each_frame_alone(franck):
+    """``rig_video`` reads the eye network :data:`EYE_BATCH` frames at a time (compiled, fused, in bf16
+    where the CPU has AMX); each frame gets what it reads alone in float32, to 1e-4 in float32 and 0.03 in
+    bf16. The face network compiled for inference reads as the plain one does."""
+    import torch
+
+    from perfcap.face.eyes import EyeReader
+    from perfcap.face.rig import DEFAULT_RIG, EYE_BATCH, RigTracker
+    from perfcap.face.video import iter_frames
+
+    t = RigTracker(eyes=False)
+    frames = list(iter_frames(franck, 4400, 4400 + EYE_BATCH + 3))
+    rgbs = dict(frames)
+    tracked = [(rgbs[i], p) for i, p, _, _ in t.track_frames(iter(frames)) if p is not None]
+    assert len(tracked) == len(frames)
+    x = torch.zeros(1, 1, t.size, t.size).normal_(generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(t.net(x), t.model(x)))
+    alone = EyeReader(t.pkg["eyes"], t.names, DEFAULT_RIG, 1, bf16=False)
+    want = np.stack([alone.read(rgb, p) for rgb, p in tracked])
+    for bf16, tol in ((False, 1e-4), (True, 0.03)):
+        r = EyeReader(t.pkg["eyes"], t.names, DEFAULT_RIG, EYE_BATCH, bf16=bf16)
+        x = np.stack([r.inputs(rgb, p) for rgb, p in tracked])
+        got = np.concatenate([r.read_inputs(x[:EYE_BATCH]), r.read_inputs(x[EYE_BATCH:])])
+        assert np.abs(got - want).max() < tol, bf16
+    assert np.ptp(want[:, 0]) > 0.1  # the frames hold a blink: the readings are not all alike
 
 
 def test_rig_reads_the_eyes_with_the_eye_network_unless_told_not_to(rig_json, tmp_path, franck):

@@ -89,9 +89,9 @@ class CropStabilizer:
         self.cur = None
 
     def update(self, target: Crop) -> Crop:
-        if self.cur is None:
+        if self.cur is None:  # a copy is returned, never the state itself, which later updates change
             self.cur = Crop(target.cx, target.cy, target.size, target.angle)
-            return self.cur
+            return Crop(target.cx, target.cy, target.size, target.angle)
         c = self.cur
         d = np.array([target.cx - c.cx, target.cy - c.cy])
         if np.linalg.norm(d) > self.dz * c.size:

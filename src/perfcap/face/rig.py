@@ -42,11 +42,13 @@ from perfcap.face.rig_train import dead_zone, load_rig
 from perfcap.face.track import Tracker, _grown
 from perfcap.face.train import progress_bar
 from perfcap.face.video import iter_frames, video_info
+from perfcap.modelfile import inference_net
 
 DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
 # face score below which a frame is lost: real faces on franck's validation split all score >= 0.999, and a
 # frame of coloured noise reached 0.89
 MIN_SCORE = 0.9
+EYE_BATCH = 32  # frames whose eyes the eye network reads in one call
 INNER = np.arange(17, 68)  # landmarks that do not slide with the head's turn (the jaw contour does)
 
 
@@ -119,18 +121,15 @@ class RigTracker(Tracker):
         self.names = [str(n) for n in meta.get("names", [])] or None
         dz = meta.get("dead_zone")
         self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == self.model.cfg.n_controls else None
-        x = torch.zeros(1, 1, self.size, self.size)
-        with torch.inference_mode():
-            self.net = torch.jit.freeze(torch.jit.trace(self.model.eval(), x))
-            for _ in range(3):
-                self.net(x)
+        self.net = inference_net(self.model, torch.zeros(1, 1, self.size, self.size))
         # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes);
-        # ``eyes=False`` reads them from the face network (faster: the eye network is 2 ms of 7 a frame)
-        self.eyes = None
+        # ``eyes=False`` reads them from the face network. With ``defer_eyes`` :meth:`infer` leaves the eye
+        # network's input in ``eye_input`` for the caller to read with other frames' (see rig_video)
+        self.eyes, self.defer_eyes, self.eye_input = None, False, None
         if eyes and "eyes" in self.pkg and self.names:
             from perfcap.face.eyes import EyeReader
 
-            self.eyes = EyeReader(self.pkg["eyes"], self.names, Path(model_path))
+            self.eyes = EyeReader(self.pkg["eyes"], self.names, Path(model_path), EYE_BATCH)
         self.last: tuple[np.ndarray, np.ndarray, Crop] | None = None
 
     def infer(self, rgb: np.ndarray, crop: Crop) -> tuple[np.ndarray, float]:
@@ -141,7 +140,9 @@ class RigTracker(Tracker):
         q = from_crop((p[0].numpy() + 1) * (0.5 * (self.size - 1)), m)
         w = torch.sigmoid(wl[0]).numpy()
         w = w if self.floor is None else dead_zone(w, self.floor)
-        if self.eyes is not None:
+        if self.eyes is not None and self.defer_eyes:
+            self.eye_input = self.eyes.inputs(rgb, q)
+        elif self.eyes is not None:
             w[self.eyes.index] = self.eyes.read(rgb, q)
         self.last = (w, rot[0].numpy(), crop)
         return q, 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
@@ -211,6 +212,7 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     info = video_info(video)
     cam = camera or Camera.default(info.width, info.height)
     tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and method == "cnn")
+    tr.defer_eyes = True
     names = tr.names or _basis().names
     cap = max(16, (stop or info.n_frames or 0) - start)
     idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
@@ -223,15 +225,34 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     given = method == "fit" and landmarks is not None
     frames = ((i, None, 0.0, None) for i, _ in iter_frames(video, start, stop)) if given \
         else tr.track_frames(iter_frames(video, start, stop))
+    # found rows waiting for the eye network (read EYE_BATCH frames at a time) and then their head pose,
+    # whose translation fit uses the eyelid landmarks of the weights
+    pending: list[tuple[int, np.ndarray, Crop]] = []
+    eye_x: list[np.ndarray] = []
+
+    def settle() -> None:
+        if tr.eyes is not None and pending:
+            w_all[np.ix_([k for k, _, _ in pending], tr.eyes.index)] = tr.eyes.read_inputs(np.stack(eye_x))
+        for k, rot6, crop in pending:
+            pose[k] = head_pose((w_all[k], rot6, crop), pts[k], cam)
+        pending.clear()
+        eye_x.clear()
+
     for i, p, sc, _ in frames:
         if n == len(idx):
             idx, score, found, pts, w_all, pose = (_grown(a) for a in (idx, score, found, pts, w_all, pose))
         idx[n], score[n] = i, sc
         if p is not None and tr.last is not None:
-            found[n], pts[n], w_all[n], pose[n] = True, p, tr.last[0], head_pose(tr.last, p, cam)
+            found[n], pts[n], w_all[n] = True, p, tr.last[0]
+            pending.append((n, tr.last[1], tr.last[2]))
+            if tr.eyes is not None:
+                eye_x.append(tr.eye_input)
+            if len(pending) == EYE_BATCH:
+                settle()
         n += 1
         if bar is not None:
             bar.update(1)
+    settle()
     dt = time.time() - t0
     if bar is not None:
         bar.close()

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -81,6 +82,8 @@ class Renders:
 
 
 def load_renders(folders: list[str | os.PathLike]) -> Renders:
+    """The renders of ``folders``, concatenated; a folder rendered at another size (``--size``) is resized
+    to the first folder's, its landmarks and camera with it."""
     parts = []
     for d in folders:
         p = Path(d) / "renders.npz"
@@ -88,8 +91,22 @@ def load_renders(folders: list[str | os.PathLike]) -> Renders:
             raise no_such(p, hint="a folder written by 'perfcap face render'")
         parts.append(read_npz(p, "face renders (perfcap face render)"))
     names = [str(n) for n in parts[0]["names"]]
-    cat = {k: np.concatenate([z[k] for z in parts]) for k in ("images", "landmarks", "weights", "pose", "camera")}
-    return Renders(names=names, **cat)
+    if any([str(n) for n in z["names"]] != names for z in parts):
+        raise PerfcapError(f"the render folders {', '.join(map(str, folders))} hold different controls")
+    size = parts[0]["images"].shape[1]
+    images = np.empty((sum(len(z["images"]) for z in parts), size, size, 3), np.uint8)
+    k = 0
+    for z in parts:  # filled in place: the renders are the largest arrays a training holds
+        n, s = len(z["images"]), size / z["images"].shape[1]
+        images[k:k + n] = z["images"] if s == 1 else [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA
+                                                               if s < 1 else cv2.INTER_LINEAR) for im in z["images"]]
+        if s != 1:  # pixel centres at integers: x' = (x + 0.5) s - 0.5
+            z["landmarks"] = (z["landmarks"] + 0.5) * s - 0.5
+            z["camera"] = np.concatenate([z["camera"][:, :1] * s, (z["camera"][:, 1:] + 0.5) * s - 0.5], 1)
+        k += n
+        z.pop("images")
+    cat = {k: np.concatenate([z[k] for z in parts]).astype(np.float32) for k in ("landmarks", "weights", "pose", "camera")}
+    return Renders(images=images, names=names, **cat)
 
 
 def render_sets(train_dirs: list, val_dir: str | os.PathLike) -> tuple[Renders, Renders]:

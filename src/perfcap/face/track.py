@@ -27,6 +27,7 @@ from perfcap.face.crop import Crop, CropStabilizer, crop_from_points, crop_matri
 from perfcap.face.labels import Labels, save_labels
 from perfcap.face.train import load_model, progress_bar
 from perfcap.face.video import VideoWriter, iter_frames, video_info
+from perfcap.modelfile import inference_net
 
 
 def smooth_params(strength: float) -> tuple[float, float]:
@@ -81,11 +82,7 @@ class Tracker:
         self.model_path = str(model_path)
         self.size = self.model.cfg.size
         self.smooth, self.min_score, self.bf16 = smooth, min_score, bf16
-        x = torch.zeros(1, 1, self.size, self.size)
-        with torch.inference_mode():
-            self.net = torch.jit.freeze(torch.jit.trace(self.model, x)) if not bf16 else self.model
-            for _ in range(3):
-                self.net(x)
+        self.net = inference_net(self.model, torch.zeros(1, 1, self.size, self.size)) if not bf16 else self.model
 
     def infer(self, rgb: np.ndarray, crop: Crop) -> tuple[np.ndarray, float]:
         """Landmarks ``[K, 2]`` in source pixels and face probability for one crop of ``rgb``."""
