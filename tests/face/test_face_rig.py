@@ -293,7 +293,7 @@ def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(t
 def test_the_eyes_read_many_frames_at_once_as_each_frame_alone(franck):
     """``rig_video`` reads the eye network :data:`EYE_BATCH` frames at a time (compiled, fused, in bf16
     where the CPU has AMX); each frame gets what it reads alone in float32, to 1e-4 in float32 and 0.03 in
-    bf16. The face network compiled for inference reads as the plain one does."""
+    bf16."""
     import torch
 
     from perfcap.face.eyes import EyeReader
@@ -305,9 +305,6 @@ def test_the_eyes_read_many_frames_at_once_as_each_frame_alone(franck):
     rgbs = dict(frames)
     tracked = [(rgbs[i], p) for i, p, _, _ in t.track_frames(iter(frames)) if p is not None]
     assert len(tracked) == len(frames)
-    x = torch.zeros(1, 1, t.size, t.size).normal_(generator=torch.Generator().manual_seed(0))
-    with torch.inference_mode():
-        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(t.net(x), t.model(x)))
     alone = EyeReader(t.pkg["eyes"], t.names, DEFAULT_RIG, 1, bf16=False)
     want = np.stack([alone.read(rgb, p) for rgb, p in tracked])
     for bf16, tol in ((False, 1e-4), (True, 0.03)):
@@ -316,6 +313,35 @@ def test_the_eyes_read_many_frames_at_once_as_each_frame_alone(franck):
         got = np.concatenate([r.read_inputs(x[:EYE_BATCH]), r.read_inputs(x[EYE_BATCH:])])
         assert np.abs(got - want).max() < tol, bf16
     assert np.ptp(want[:, 0]) > 0.1  # the frames hold a blink: the readings are not all alike
+
+
+def test_the_rig_reads_each_crop_and_its_mirror_image(franck):
+    """The weights and head rotation are the mean of the crop's reading and its mirror image's mapped back
+    (sides swapped, rotation S R S); landmarks and face score are the crop's own, so tracking is as without.
+    Compiled for inference (frozen, fused), the network reads as the plain one does."""
+    from perfcap.face.rig import RigTracker
+    from perfcap.face.rig_train import MIRROR_6D, mirror_controls
+    from perfcap.face.video import iter_frames
+
+    t = RigTracker(eyes=False)
+    _, rgb = next(iter_frames(franck, 4400, 4401))
+    crop, _, _ = t.acquire(rgb)
+    from perfcap.face.augment import normalize, to_gray
+    from perfcap.face.crop import crop_matrix, warp
+
+    x = torch.from_numpy(normalize(to_gray(warp(rgb, crop_matrix(crop, t.size), t.size))))[None, None]
+    with torch.inference_mode():
+        p, logit, w, r = t.net(x)
+        p0, logit0, w0, r0 = t.model(x)
+        _, _, wm, rm = t.model(torch.flip(x, dims=[-1]))
+    c = torch.from_numpy(mirror_controls(t.names))
+    assert torch.allclose(p, p0, atol=1e-4) and torch.allclose(logit, logit0, atol=1e-4)
+    assert torch.allclose(w, (w0 + wm[:, c]) / 2, atol=1e-4)
+    assert torch.allclose(r, (r0 + rm * torch.from_numpy(MIRROR_6D)) / 2, atol=1e-4)
+    assert not torch.allclose(w, w0, atol=1e-2)  # the mirror reading does change the weights
+    plain = RigTracker(eyes=False, mirror=False)
+    with torch.inference_mode():
+        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(plain.net(x), t.model(x)))
 
 
 def test_rig_reads_the_eyes_with_the_eye_network_unless_told_not_to(rig_json, tmp_path, franck):

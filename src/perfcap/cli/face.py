@@ -170,7 +170,7 @@ def _rig(a: argparse.Namespace) -> int:
         lab = load_labels(a.landmarks)
     res = rig_video(a.video, a.model, method=a.method, smooth=a.smooth, start=a.start, stop=_stop(a),
                     threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score,
-                    eyes=not a.no_eyes)
+                    eyes=not a.no_eyes, mirror=not a.no_mirror)
     fmt = SUFFIX_FORMATS[next(x for x in SUFFIX_FORMATS if a.output.lower().endswith(x))]
     if fmt in ("gltf", "usd", "fbx"):  # the ICT head, its 53 shapes animated (the pose stays in the curves)
         write_head(res.to_curves("ict"), a.output, fmt, inputs=[a.video, a.model])
@@ -351,7 +351,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--min-score", type=float, default=0.9, help="face score below this marks a frame lost")
     q.add_argument("--names", default="arkit", choices=["arkit", "ict"], help="control names in the output")
     q.add_argument("--no-eyes", action="store_true",
-                   help="read the eyes with the face network, not the eye network (about 1.5x faster, cruder eyes)")
+                   help="read the eyes with the face network, not the eye network (faster, cruder eyes)")
+    q.add_argument("--no-mirror", action="store_true",
+                   help="read each crop once, not also mirrored (faster; head rotation 3.4 deg off on renders, not 3.0)")
     _range_args(q)
     add_threads(q)
     q.add_argument("--quiet", action="store_true", help="no progress bar")

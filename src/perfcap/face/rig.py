@@ -38,7 +38,7 @@ from perfcap.errors import PerfcapError
 from perfcap.face.augment import normalize, to_gray
 from perfcap.face.crop import Crop, crop_from_points, crop_matrix, from_crop, warp
 from perfcap.face.pose import POSE_NAMES, Camera, crop_view, head_angles, head_from_view, solve_translation
-from perfcap.face.rig_train import dead_zone, load_rig
+from perfcap.face.rig_train import MIRROR_6D, dead_zone, load_rig, mirror_controls
 from perfcap.face.track import Tracker, _grown
 from perfcap.face.train import progress_bar
 from perfcap.face.video import iter_frames, video_info
@@ -106,12 +106,31 @@ def smooth_rig(weights: np.ndarray, pose: np.ndarray, found: np.ndarray, fps: fl
     return np.clip(w, 0, 1).astype(np.float32), p.astype(np.float32)
 
 
+class MirrorAverage(torch.nn.Module):
+    """A :class:`perfcap.face.model.RigNet` that reads each crop twice, as it is and mirrored (one batch of
+    two), and gives the mean of the two readings of the weights and the head rotation, the mirror's mapped
+    back (left and right controls swapped, the rotation ``S R S``); landmarks and face score are the plain
+    crop's, so the tracking follows the network alone. On the validation renders (seed 101) the head
+    rotation error fell from 3.37 to 3.00 deg mean for 0.6 ms a frame."""
+
+    def __init__(self, net: torch.nn.Module, names: list[str]):
+        super().__init__()
+        self.net, self.cfg = net, net.cfg
+        self.register_buffer("controls", torch.from_numpy(mirror_controls(names)))
+        self.register_buffer("mirror_6d", torch.from_numpy(MIRROR_6D))
+
+    def forward(self, x: torch.Tensor):
+        n = x.shape[0]
+        p, logit, w, r = self.net(torch.cat([x, torch.flip(x, dims=[-1])]))
+        return p[:n], logit[:n], (w[:n] + w[n:, self.controls]) / 2, (r[:n] + r[n:] * self.mirror_6d) / 2
+
+
 class RigTracker(Tracker):
     """The rig network plus tracking state. :meth:`infer` (one crop) returns landmarks and face score like
     the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
 
     def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE,
-                 eyes: bool = True):
+                 eyes: bool = True, mirror: bool = True):
         torch.set_num_threads(threads)
         self.model, self.pkg = load_rig(model_path)
         self.model_path = str(model_path)
@@ -121,7 +140,9 @@ class RigTracker(Tracker):
         self.names = [str(n) for n in meta.get("names", [])] or None
         dz = meta.get("dead_zone")
         self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == self.model.cfg.n_controls else None
-        self.net = inference_net(self.model, torch.zeros(1, 1, self.size, self.size))
+        # ``mirror``: weights and head rotation read from the crop and its mirror image (MirrorAverage)
+        net = MirrorAverage(self.model, self.names) if mirror and self.names else self.model
+        self.net = inference_net(net, torch.zeros(1, 1, self.size, self.size))
         # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes);
         # ``eyes=False`` reads them from the face network. With ``defer_eyes`` :meth:`infer` leaves the eye
         # network's input in ``eye_input`` for the caller to read with other frames' (see rig_video)
@@ -198,12 +219,13 @@ def model_landmarks(weights: np.ndarray) -> np.ndarray:
 def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, method: str = "cnn",
               smooth: float = 1.0, camera: Camera | None = None, start: int = 0, stop: int | None = None,
               threads: int = 1, landmarks=None, progress: bool = False, min_score: float = MIN_SCORE,
-              eyes: bool = True) -> RigResult:
+              eyes: bool = True, mirror: bool = True) -> RigResult:
     """Rig controls for frames ``start .. stop-1`` of ``video`` (see the module docstring).
 
     ``landmarks``: for ``method="fit"``, a :class:`perfcap.face.labels.Labels` of the video (e.g. from
     ``perfcap face track``) to fit instead of the rig network's own landmarks. ``eyes``: read the eyes
-    with the model file's eye network, if it has one (the fit never uses it: it sees only landmarks)."""
+    with the model file's eye network, if it has one (the fit never uses it: it sees only landmarks).
+    ``mirror``: read the weights and head rotation from each crop and its mirror image (:class:`MirrorAverage`)."""
     if method not in ("cnn", "fit"):
         raise PerfcapError(f"unknown rig method {method!r} (cnn, fit)")
     if landmarks is not None and landmarks.points.shape[1] != 68:
@@ -211,7 +233,7 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
                            f"{landmarks.points.shape[1]}")
     info = video_info(video)
     cam = camera or Camera.default(info.width, info.height)
-    tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and method == "cnn")
+    tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and method == "cnn", mirror=mirror)
     tr.defer_eyes = True
     names = tr.names or _basis().names
     cap = max(16, (stop or info.n_frames or 0) - start)

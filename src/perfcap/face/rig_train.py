@@ -56,7 +56,7 @@ class RigTrainConfig(Schedule):
     real_frac: float = 0.0  # share of each batch from a real actor's video (landmark loss only), if given
     # share of the faces mirrored (left and right controls swapped): twice the faces, and a network that
     # reads a face and its mirror image alike (averaging the two readings had cut validation's rotation
-    # error by a tenth, scripts/face_flip_diagnosis.py)
+    # error by a tenth; the runtime now does so too, perfcap.face.rig.MirrorAverage)
     flip: float = 0.5
     model: RigConfig = field(default_factory=RigConfig)
 
