@@ -80,7 +80,8 @@ def _size_ok(v) -> bool:
 
 
 def build_model(factory: Callable[[], torch.nn.Module], state: dict, p: Path, what: str) -> torch.nn.Module:
-    """``factory()`` loaded with the file's weights ``state`` (cast to float32), in eval mode.
+    """``factory()`` loaded with copies of the file's weights ``state`` in the network's own dtypes (float32
+    weights from a float16 file), in eval mode.
 
     The network is built on the meta device first: a file whose tensors are not exactly its keys and
     shapes, or hold NaN or infinity, is refused before any real memory is allocated for it.

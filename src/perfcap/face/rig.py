@@ -111,7 +111,7 @@ class MirrorAverage(torch.nn.Module):
     two), and gives the mean of the two readings of the weights and the head rotation, the mirror's mapped
     back (left and right controls swapped, the rotation ``S R S``); landmarks and face score are the plain
     crop's, so the tracking follows the network alone. On the validation renders (seed 101) the head
-    rotation error fell from 3.37 to 3.00 deg mean for 0.6 ms a frame."""
+    rotation error of v2's file fell from 3.37 to 3.02 deg mean, for 0.6 ms a frame."""
 
     def __init__(self, net: torch.nn.Module, names: list[str]):
         super().__init__()

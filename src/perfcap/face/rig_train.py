@@ -95,15 +95,15 @@ def load_renders(folders: list[str | os.PathLike]) -> Renders:
         raise PerfcapError(f"the render folders {', '.join(map(str, folders))} hold different controls")
     size = parts[0]["images"].shape[1]
     images = np.empty((sum(len(z["images"]) for z in parts), size, size, 3), np.uint8)
-    k = 0
+    row = 0
     for z in parts:  # filled in place: the renders are the largest arrays a training holds
         n, s = len(z["images"]), size / z["images"].shape[1]
-        images[k:k + n] = z["images"] if s == 1 else [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA
+        images[row:row + n] = z["images"] if s == 1 else [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA
                                                                if s < 1 else cv2.INTER_LINEAR) for im in z["images"]]
         if s != 1:  # pixel centres at integers: x' = (x + 0.5) s - 0.5
             z["landmarks"] = (z["landmarks"] + 0.5) * s - 0.5
             z["camera"] = np.concatenate([z["camera"][:, :1] * s, (z["camera"][:, 1:] + 0.5) * s - 0.5], 1)
-        k += n
+        row += n
         z.pop("images")
     cat = {k: np.concatenate([z[k] for z in parts]).astype(np.float32) for k in ("landmarks", "weights", "pose", "camera")}
     return Renders(images=images, names=names, **cat)
