@@ -353,7 +353,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--no-eyes", action="store_true",
                    help="read the eyes with the face network, not the eye network (faster, cruder eyes)")
     q.add_argument("--no-mirror", action="store_true",
-                   help="read each crop once, not also mirrored (faster; head rotation 3.4 deg off on renders, not 3.0)")
+                   help="read each crop once, not also mirrored (faster; v2's head rotation error on the validation "
+                        "renders 3.37 deg mean, 3.02 with the mirror)")
     _range_args(q)
     add_threads(q)
     q.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -204,7 +204,8 @@ class EyeReader:
     of one frame from its landmarks; :meth:`inputs` and :meth:`read_inputs` read ``batch`` frames at once
     (the network is compiled for that batch), 0.4 ms a frame against 2.5 for one frame alone: a small
     network's time is the per-layer overhead of each call. In bf16 where the CPU has AMX
-    (:func:`perfcap.config.cpu_has_fast_bf16`): validation MAE 0.0770 either way, twice as fast."""
+    (:func:`perfcap.config.cpu_has_fast_bf16`): v2's validation MAE 0.0770 either way (true-landmark
+    crops), twice as fast."""
 
     def __init__(self, doc: dict, names: list[str], path: Path, batch: int, bf16: bool | None = None):
         model = load_eyes(doc, path)
@@ -215,8 +216,8 @@ class EyeReader:
         self.index = [names.index(n) for n in ALL_NAMES]
         dz = meta.get("dead_zone")
         self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == len(ALL_NAMES) else None
-        self.bf16 = cpu_has_fast_bf16() if bf16 is None else bf16
-        self.net = inference_net(model, torch.zeros(2 * batch, 1, self.size, self.size), self.bf16)
+        bf16 = cpu_has_fast_bf16() if bf16 is None else bf16
+        self.net = inference_net(model, torch.zeros(2 * batch, 1, self.size, self.size), bf16)
 
     def inputs(self, rgb: np.ndarray, points: np.ndarray) -> np.ndarray:
         """The network's input ``[2, S, S]`` (:data:`SIDES` order) of ``rgb`` whose landmarks are

@@ -115,7 +115,7 @@ class MirrorAverage(torch.nn.Module):
 
     def __init__(self, net: torch.nn.Module, names: list[str]):
         super().__init__()
-        self.net, self.cfg = net, net.cfg
+        self.net = net
         self.register_buffer("controls", torch.from_numpy(mirror_controls(names)))
         self.register_buffer("mirror_6d", torch.from_numpy(MIRROR_6D))
 
@@ -130,7 +130,7 @@ class RigTracker(Tracker):
     the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
 
     def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE,
-                 eyes: bool = True, mirror: bool = True):
+                 eyes: bool = True, mirror: bool = True, defer_eyes: bool = False):
         torch.set_num_threads(threads)
         self.model, self.pkg = load_rig(model_path)
         self.model_path = str(model_path)
@@ -146,7 +146,7 @@ class RigTracker(Tracker):
         # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes);
         # ``eyes=False`` reads them from the face network. With ``defer_eyes`` :meth:`infer` leaves the eye
         # network's input in ``eye_input`` for the caller to read with other frames' (see rig_video)
-        self.eyes, self.defer_eyes, self.eye_input = None, False, None
+        self.eyes, self.defer_eyes, self.eye_input = None, defer_eyes, None
         if eyes and "eyes" in self.pkg and self.names:
             from perfcap.face.eyes import EyeReader
 
@@ -233,8 +233,10 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
                            f"{landmarks.points.shape[1]}")
     info = video_info(video)
     cam = camera or Camera.default(info.width, info.height)
-    tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and method == "cnn", mirror=mirror)
-    tr.defer_eyes = True
+    # the fit sees only landmarks, which are the plain crop's: it needs neither the eyes nor the mirror reading
+    cnn = method == "cnn"
+    tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and cnn, mirror=mirror and cnn,
+                    defer_eyes=True)
     names = tr.names or _basis().names
     cap = max(16, (stop or info.n_frames or 0) - start)
     idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
