@@ -11,6 +11,7 @@ import torch
 
 from perfcap.body.data import Stream, load_database
 from perfcap.body.layout import read_layout
+from perfcap.config import cpu_name
 
 
 def main() -> None:
@@ -32,7 +33,7 @@ def main() -> None:
     dt = time.perf_counter() - t0
     n = args.batches * args.batch
     print(f"stream: {n} samples in {dt:.2f} s = {n / dt:,.0f} samples/s "
-          f"(batch {args.batch}, {args.threads} threads, {db.num_frames} database frames)")
+          f"(batch {args.batch}, {args.threads} threads, {db.num_frames} database frames; {cpu_name()})")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from perfcap.anim.bvh import read_bvh
-from perfcap.config import shared_path
+from perfcap.config import cpu_name, shared_path
 from perfcap.errors import PerfcapError
 
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"takes: {len(takes)}")
     print(f"frames: {frames}")
     print(f"seconds: {seconds:.2f}")
-    print(f"frames/s: {rate:,.0f}  (target >= 10,000)")
+    print(f"frames/s: {rate:,.0f}  (target >= 10,000; {cpu_name()})")
     print(f"load average (1 min) before/after: {load_before:.2f}/{load_after:.2f} on {os.cpu_count()} cores")
     return 0
 

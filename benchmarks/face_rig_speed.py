@@ -13,7 +13,7 @@ import argparse
 import os
 import time
 
-from perfcap.config import cpu_name, shared_path
+from perfcap.config import cpu_has_fast_bf16, cpu_name, precision_name, shared_path
 from perfcap.face.rig import DEFAULT_RIG, rig_video
 from perfcap.face.train import time_split
 
@@ -30,7 +30,8 @@ def main() -> None:
     a = ap.parse_args()
     video = shared_path("data", "face", "franck.mp4")
     s0 = time_split(4800)["test"][0]
-    print(f"cpu: {cpu_name()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    print(f"cpu: {cpu_name()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; face network fp32 "
+          f"(bf16 is slower at batch 1, benchmarks/precision.py), eye network {precision_name(cpu_has_fast_bf16())}")
     for th in a.threads:
         best, best_cpu = 0.0, 0.0
         for _ in range(a.repeat):

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch
 
-from perfcap.config import REPO_ROOT, shared_path
+from perfcap.config import REPO_ROOT, cpu_name, shared_path
 from perfcap.face.track import Tracker, filter_points
 from perfcap.face.train import time_split
 from perfcap.face.video import iter_frames, read_frames
@@ -38,7 +38,7 @@ def main() -> None:
     t = time.perf_counter()
     n = sum(1 for _ in iter_frames(video, s0, s0 + a.frames))
     print(f"decode (PyAV, RGB, 360x288): {n / (time.perf_counter() - t):.0f} frames/s")
-    print(f"cpu cores: {os.cpu_count()}, load average: {os.getloadavg()[0]:.1f} (shared machine)")
+    print(f"cpu: {cpu_name()}, {os.cpu_count()} cores, load average: {os.getloadavg()[0]:.1f} (shared machine)")
     for bf16 in (False, True) if a.bf16 else (False,):
         for th in a.threads:
             tr = Tracker(a.model, threads=th, bf16=bf16)

@@ -31,7 +31,7 @@ torch.set_num_threads(int(sys.argv[2]))
 from perfcap.speech import infer, export
 ru0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
-c = infer.animate_file(sys.argv[1], fps=30)
+c = infer.animate_file(sys.argv[1], fps=30, bf16=sys.argv[4] == "bf16")
 t2 = time.perf_counter()
 export.write(c, sys.argv[3])
 t3 = time.perf_counter()
@@ -68,22 +68,23 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--rate", type=int, default=44100)
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"],
+                    help="the U-Net's precision (perfcap speech animate runs fp32; bf16 autocast timed beside it)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as td:
         wav = Path(td) / "long.wav"
         t = time.perf_counter()
         dur = make_file(wav, a.minutes, a.rate)
         print(f"test file: {dur / 60:.1f} min, {a.rate} Hz mono, {wav.stat().st_size / 2**20:.0f} MB "
-              f"(made in {time.perf_counter() - t:.1f} s); CPU: {cpu_name()}; model inference fp32 "
-              f"(bf16 autocast was slower for this small conv net, see the model card)")
-        for th in a.threads:
-            r = subprocess.run([sys.executable, "-c", CHILD, str(wav), str(th), str(Path(td) / "out.json")],
+              f"(made in {time.perf_counter() - t:.1f} s); CPU: {cpu_name()}")
+        for th, prec in [(th, p) for th in a.threads for p in a.precisions]:
+            r = subprocess.run([sys.executable, "-c", CHILD, str(wav), str(th), str(Path(td) / "out.json"), prec],
                                capture_output=True, text=True)
             if r.returncode != 0:
                 print(r.stderr[-2000:])
                 continue
             m = json.loads(r.stdout.strip().splitlines()[-1])
-            print(f"threads={th}: wall {m['total_s']:.2f} s = {m['audio_s'] / m['total_s']:.0f}x real time "
+            print(f"threads={th}, U-Net {prec}: wall {m['total_s']:.2f} s = {m['audio_s'] / m['total_s']:.0f}x real time "
                   f"(streamed decode + animate {m['animate_s']:.2f} s, export {m['export_s']:.2f} s); "
                   f"CPU time {m['cpu_s']:.2f} s = {m['audio_s'] / m['cpu_s']:.0f}x real time per core; "
                   f"peak RSS {m['peak_rss_mb']:.0f} MB; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")

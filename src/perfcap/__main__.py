@@ -1,5 +1,3 @@
-import sys
+from perfcap.cli.main import run
 
-from perfcap.cli.main import main
-
-sys.exit(main())
+run()

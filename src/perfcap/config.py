@@ -29,31 +29,43 @@ def shared_path(*parts: str, must_exist: bool = True) -> Path:
     return p
 
 
+def _cpu_info() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def bf16_units(info: str | None = None) -> str:
+    """The bfloat16 matrix units this CPU has, from its flags: ``"AMX"`` (``amx_bf16``), ``"AVX-512
+    BF16"`` (``avx512_bf16``) or ``"no bf16 units"``."""
+    flags = set(next((ln.split(":", 1)[1].split() for ln in (info if info is not None else _cpu_info()).splitlines()
+                      if ln.startswith("flags")), []))
+    return "AMX" if "amx_bf16" in flags else "AVX-512 BF16" if "avx512_bf16" in flags else "no bf16 units"
+
+
 def cpu_name() -> str:
-    """The CPU's model name and whether it has AMX (bf16 matmul fast), from ``/proc/cpuinfo``: every
+    """The CPU's model name and its bfloat16 units (:func:`bf16_units`), from ``/proc/cpuinfo``: every
     printed speed figure names it."""
     import platform
 
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
+    info = _cpu_info()
     name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
-                platform.machine())
-    return f"{name} ({'AMX' if 'amx_bf16' in info else 'no AMX'})"
+                platform.processor() or platform.machine())
+    return f"{name} ({bf16_units(info)})"
 
 
 def cpu_has_fast_bf16() -> bool:
-    """Whether bfloat16 matrix products run fast on this CPU: AMX tiles (``amx_bf16``). Without them
-    bf16 is emulated: on a Xeon with AVX-512 alone, bf16 matmul measured 0.03 TFLOP/s against 0.15 for
-    fp32. ``PERFCAP_PRECISION=bf16|fp32`` overrides."""
+    """Whether bfloat16 matrix products run fast on this CPU: where it has bf16 units, AMX tiles or AVX-512
+    BF16 (oneDNN runs bf16 on them natively); without either, bf16 is emulated. Measured, one thread: on a
+    Xeon with AMX a 2,048-wide MLP ran 3x faster under bf16 autocast; on an AMD EPYC with AVX-512 BF16,
+    matrix products of 512 to 2,048 ran at 0.33-0.38 TFLOP/s against 0.05-0.09 for fp32 (the MLP 12.9 ms
+    against 58.1); on a Xeon with AVX-512 alone, 0.03 against 0.15.
+    ``PERFCAP_PRECISION=bf16|fp32`` overrides."""
     env = os.environ.get("PERFCAP_PRECISION", "").lower()
     if env in ("bf16", "fp32"):
         return env == "bf16"
-    try:
-        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
+    return bf16_units() != "no bf16 units"
 
 
 def precision_name(bf16: bool) -> str:

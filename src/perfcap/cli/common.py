@@ -69,7 +69,7 @@ def add_threads(p: argparse.ArgumentParser) -> argparse.Action:
 
 
 def add_fp32(p: argparse.ArgumentParser, help: str = "run the network in float32 (default: bfloat16 where the "
-                                                     "CPU has AMX, else float32)") -> argparse.Action:
+                                                     "CPU has bf16 units, AMX or AVX-512 BF16; else float32)") -> argparse.Action:
     return p.add_argument("--fp32", action="store_true", help=help)
 
 

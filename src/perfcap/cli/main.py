@@ -10,8 +10,12 @@ interrupted.
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
 import sys
+import threading
+from typing import NoReturn
 
 from perfcap.cli.common import Parser
 from perfcap.errors import PerfcapError, no_such
@@ -127,5 +131,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> NoReturn:
+    """The console entry point: :func:`main`, then a quick exit. The interpreter's teardown of torch's
+    modules took 0.45-0.7 s after a command that imported it (AMD EPYC, `import torch` alone 1.9 s against
+    1.4): the exit handlers run and the output is flushed, the teardown is skipped. With another thread
+    still running, the exit is the ordinary one."""
+    rc = main()
+    if threading.active_count() > 1:
+        sys.exit(rc)
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, ValueError):  # the reader went away, or a stream was closed: nothing to flush
+        pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

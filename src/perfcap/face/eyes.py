@@ -203,9 +203,9 @@ class EyeReader:
     """The eye network of a rig model file, for the tracking loop: :meth:`read` gives the 14 eye controls
     of one frame from its landmarks; :meth:`inputs` and :meth:`read_inputs` read ``batch`` frames at once
     (the network is compiled for that batch), 0.4 ms a frame against 2.5 for one frame alone: a small
-    network's time is the per-layer overhead of each call. In bf16 where the CPU has AMX
+    network's time is the per-layer overhead of each call. In bf16 where the CPU has bf16 units
     (:func:`perfcap.config.cpu_has_fast_bf16`): v2's validation MAE 0.0770 either way (true-landmark
-    crops), twice as fast."""
+    crops), twice as fast on a Xeon with AMX."""
 
     def __init__(self, doc: dict, names: list[str], path: Path, batch: int, bf16: bool | None = None):
         model = load_eyes(doc, path)
