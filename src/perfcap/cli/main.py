@@ -135,10 +135,10 @@ def run() -> NoReturn:
     """The console entry point: :func:`main`, then a quick exit. The interpreter's teardown of torch's
     modules took 0.45-0.7 s after a command that imported it (AMD EPYC, `import torch` alone 1.9 s against
     1.4): the exit handlers run and the output is flushed, the teardown is skipped. With another thread
-    still running, the exit is the ordinary one."""
+    still running that is not a daemon, the exit is the ordinary one."""
     rc = main()
-    if threading.active_count() > 1:
-        sys.exit(rc)
+    if any(t is not threading.main_thread() and not t.daemon for t in threading.enumerate()):
+        sys.exit(rc)  # a thread the interpreter would wait for (daemon ones, as tqdm's monitor, it would not)
     atexit._run_exitfuncs()
     try:
         sys.stdout.flush()
