@@ -196,3 +196,28 @@ def test_help_is_torch_free_for_every_stage():
             "assert 'torch' not in sys.modules, 'torch imported for --help'\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+ENTRY = ("import atexit, sys, threading, time\n"
+         "from pathlib import Path\n"
+         "out = Path(sys.argv[1])\n"
+         "atexit.register(lambda: out.with_suffix('.atexit').write_text('ran'))\n"
+         "if sys.argv[2] == 'thread':\n"
+         "    threading.Thread(target=lambda: (time.sleep(0.3), out.with_suffix('.thread').write_text('done'))).start()\n"
+         "sys.argv = ['perfcap', *sys.argv[3:]]\n"
+         "from perfcap.cli.main import run\n"
+         "run()\n")
+
+
+@pytest.mark.parametrize("thread", ["none", "thread"])
+def test_the_entry_points_quick_exit_keeps_output_status_exit_handlers_and_threads(tmp_path, thread):
+    """``run`` skips the interpreter's teardown: what was printed still arrives through a pipe, the exit
+    status is the command's, exit handlers run, and a thread the interpreter would wait for is waited for."""
+    base = tmp_path / "probe"
+    ok = subprocess.run([sys.executable, "-c", ENTRY, str(base), thread, "--version"], capture_output=True, text=True)
+    assert ok.returncode == 0 and ok.stdout.startswith("perfcap ")
+    assert base.with_suffix(".atexit").read_text() == "ran"
+    assert base.with_suffix(".thread").exists() == (thread == "thread")
+    bad = subprocess.run([sys.executable, "-c", ENTRY, str(base), "none", "body", "solve", str(tmp_path / "no.c3d"),
+                          "-o", str(tmp_path / "o.bvh")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "no.c3d: no such file" in bad.stderr and "Traceback" not in bad.stderr
