@@ -113,7 +113,8 @@ class SolveConfig:
     twist_min_fraction: float = 0.1  # ... in at least this share of a chunk's frames
     twist_hold_s: float = 1.0  # a restart's choice is median-filtered over this
     # Execution.
-    precision: str = "auto"  # network precision: auto (bf16 where the CPU has bf16 units: AMX or AVX-512 BF16), bf16, fp32
+    # network precision: auto (bf16 where the CPU has bf16 units, AMX or AVX-512 BF16: docs/precision.md), bf16, fp32
+    precision: str = "auto"
     chunk_frames: int = 8192  # frames solved at once (memory)
 
     @staticmethod

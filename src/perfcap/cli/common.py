@@ -15,7 +15,7 @@ import os
 
 from perfcap.errors import PerfcapError, check_suffix, require_file, require_folder, require_path
 
-__all__ = ["HelpFormatter", "Parser", "commands", "add_output", "add_report", "add_threads", "add_fp32",
+__all__ = ["BF16_UNITS", "HelpFormatter", "Parser", "commands", "add_output", "add_report", "add_threads", "add_fp32",
            "add_max_frames", "hidden", "use_bf16", "threads", "positive", "check_suffix", "require_file",
            "require_folder", "require_path", "JSON", "VIDEO", "PLOT"]
 
@@ -68,8 +68,11 @@ def add_threads(p: argparse.ArgumentParser) -> argparse.Action:
                           help="torch threads (default: this machine's cores, %(default)s)")
 
 
-def add_fp32(p: argparse.ArgumentParser, help: str = "run the network in float32 (default: bfloat16 where the "
-                                                     "CPU has bf16 units, AMX or AVX-512 BF16; else float32)") -> argparse.Action:
+BF16_UNITS = "where the CPU has bf16 units (AMX or AVX-512 BF16)"  # the precision rule, in every --fp32 help
+
+
+def add_fp32(p: argparse.ArgumentParser, help: str = f"run the network in float32 (default: bfloat16 {BF16_UNITS}, "
+                                                     "else float32)") -> argparse.Action:
     return p.add_argument("--fp32", action="store_true", help=help)
 
 

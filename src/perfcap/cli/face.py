@@ -7,8 +7,8 @@ import json
 import os
 from pathlib import Path
 
-from perfcap.cli.common import (JSON, add_fp32, add_max_frames, add_output, add_report, add_threads, check_suffix,
-                                commands, hidden, positive, require_file, require_path, use_bf16)
+from perfcap.cli.common import (BF16_UNITS, JSON, add_fp32, add_max_frames, add_output, add_report, add_threads,
+                                check_suffix, commands, hidden, positive, require_file, require_path, use_bf16)
 from perfcap.config import REPO_ROOT
 from perfcap.errors import PerfcapError
 
@@ -265,7 +265,7 @@ def _training_args(q: argparse.ArgumentParser, folder: str, steps: int, batch: i
     q.add_argument("--batch", type=int, default=batch, help="crops per step")
     q.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     q.add_argument("--size", type=int, default=size, help="crop side in pixels")
-    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has bf16 units (AMX or AVX-512 BF16), else float32)")
+    add_fp32(q, f"train in float32 (default: bfloat16 autocast {BF16_UNITS}, else float32)")
     q.add_argument("--seed", type=int, default=0, help="initialisation and training draws")
     add_threads(q)
     q.add_argument("--eval-every", type=int, default=500, help="validate (and keep the best) every N steps")
@@ -319,7 +319,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--batch", type=int, default=actor.BATCH, help="crops per step")
     q.add_argument("--work-dir", help="keep the checkpoints here (a rerun resumes from its ckpt.pt; "
                    "default: a temporary folder, removed)")
-    add_fp32(q, "train in float32 (default: bfloat16 autocast where the CPU has bf16 units (AMX or AVX-512 BF16), else float32)")
+    add_fp32(q, f"train in float32 (default: bfloat16 autocast {BF16_UNITS}, else float32)")
     add_threads(q)
     add_report(q)
     q.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -412,7 +412,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--no-conditions", action="store_true", help="skip the darker/blurred/... robustness runs")
     q.add_argument("--smooth", type=float, default=1.0, help="one-euro filter strength (0: off)")
     add_threads(q)
-    add_fp32(q, "no bfloat16-inference comparison run (default: run it where the CPU has bf16 units (AMX or AVX-512 BF16)); tracking "
+    add_fp32(q, f"no bfloat16-inference comparison run (default: run it {BF16_UNITS}); tracking "
                 "runs in float32")
     hidden(q, "--no-bf16", dest="fp32", action="store_true")  # the old spelling of --fp32
     add_report(q)

@@ -132,10 +132,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> NoReturn:
-    """The console entry point: :func:`main`, then a quick exit. The interpreter's teardown of torch's
-    modules took 0.45-0.7 s after a command that imported it (AMD EPYC, `import torch` alone 1.9 s against
-    1.4): the exit handlers run and the output is flushed, the teardown is skipped. With another thread
-    still running that is not a daemon, the exit is the ordinary one."""
+    """The console entry point: :func:`main`, then a quick exit. The interpreter's teardown took 0.45-0.7 s
+    after `import torch` alone and 1.5-1.9 s after a 7,200-frame body solve, freeing what it held (AMD
+    EPYC): the exit handlers run and the output is flushed, the teardown is skipped. With a thread still
+    running that is not a daemon, the exit is the ordinary one, which waits for it."""
     rc = main()
     if any(t is not threading.main_thread() and not t.daemon for t in threading.enumerate()):
         sys.exit(rc)  # a thread the interpreter would wait for (daemon ones, as tqdm's monitor, it would not)

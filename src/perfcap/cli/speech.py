@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from perfcap.cli.common import (JSON, add_fp32, add_output, add_report, add_threads, check_suffix, commands, hidden,
-                                require_file, require_folder, use_bf16)
+from perfcap.cli.common import (BF16_UNITS, JSON, add_fp32, add_output, add_report, add_threads, check_suffix,
+                                commands, hidden, require_file, require_folder, use_bf16)
 from perfcap.errors import no_such
 
 DEFAULT_DATA = str(Path.home() / ".cache" / "perfcap" / "speech-data")
@@ -272,7 +272,7 @@ def register(subparsers) -> None:
     add_threads(p)
     p.add_argument("--eval-every", type=int, default=1000, help="validate (and keep the best) every N steps")
     p.add_argument("--ckpt-every", type=int, default=250, help="write the resumable checkpoint every N steps")
-    add_fp32(p, "train in float32 (default: bfloat16 autocast where the CPU has bf16 units (AMX or AVX-512 BF16), else float32; the shipped "
+    add_fp32(p, f"train in float32 (default: bfloat16 autocast {BF16_UNITS}, else float32; the shipped "
                 "model was trained in float32)")
     p.add_argument("--no-augment", action="store_true", help="train without augmentation (for comparison)")
     p.add_argument("--norm", choices=("cmvn", "both", "global"), default="cmvn",
@@ -333,7 +333,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-align-per-voice", type=int, default=30,
                    help="English synthetic utterances per voice for the rules path via alignment (0: skip)")
     p.add_argument("--no-real", action="store_true", help="skip the recordings in ../shared/data/speech")
-    add_fp32(p, "no bfloat16-vs-float32 comparison (default: run it where the CPU has bf16 units (AMX or AVX-512 BF16)); the model path "
+    add_fp32(p, f"no bfloat16-vs-float32 comparison (default: run it {BF16_UNITS}); the model path "
                 "runs in float32, as animate does")
     p.add_argument("--check", action="store_true", help="exit 1 unless the issue's targets hold on the split")
     add_report(p, "also write the full report here (.json)")
