@@ -16,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-from perfcap.config import bf16_units, cpu_has_fast_bf16, cpu_name
+from perfcap.config import cpu_has_fast_bf16, cpu_name
 
 
 def best_ms(fn, repeat: int) -> float:
@@ -106,8 +106,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--stages", nargs="*", default=list(STAGES))
     a = ap.parse_args()
-    print(f"CPU: {cpu_name()}; bf16 units: {bf16_units()}; the default here: "
-          f"{'bf16' if cpu_has_fast_bf16() else 'fp32'} where a stage follows the CPU")
+    print(f"CPU: {cpu_name()}; stages that follow the CPU run {'bf16' if cpu_has_fast_bf16() else 'fp32'} here")
     for th in a.threads:
         torch.set_num_threads(th)
         for name in a.stages:
