@@ -1,5 +1,9 @@
 """The precision convention: bf16 where the CPU has bf16 matrix units, from its flags; an override."""
 
+import os
+import subprocess
+import sys
+
 import pytest
 
 from perfcap import config
@@ -29,3 +33,12 @@ def test_precision_follows_the_units_and_the_override_wins(monkeypatch, info, fa
     assert config.cpu_has_fast_bf16() is False
     monkeypatch.setenv("PERFCAP_PRECISION", "BF16")
     assert config.cpu_has_fast_bf16() is True
+    monkeypatch.setenv("PERFCAP_PRECISION", "auto")
+    assert config.cpu_has_fast_bf16() is fast
+
+
+def test_a_precision_it_does_not_know_is_one_clear_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "perfcap", "body", "demo", "-o", str(tmp_path / "demo")],
+                       capture_output=True, text=True, env={**os.environ, "PERFCAP_PRECISION": "fp16"})
+    assert r.returncode == 2 and "PERFCAP_PRECISION must be bf16, fp32 or auto (got 'fp16')" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "demo").exists()

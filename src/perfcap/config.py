@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from perfcap.errors import no_such
+from perfcap.errors import PerfcapError, no_such
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -61,11 +61,20 @@ def cpu_has_fast_bf16() -> bool:
     Xeon with AMX a 2,048-wide MLP ran 3x faster under bf16 autocast; on an AMD EPYC with AVX-512 BF16,
     matrix products of 512 to 2,048 ran at 0.33-0.38 TFLOP/s against 0.05-0.09 for fp32 (the MLP 12.9 ms
     against 58.1); on a Xeon with AVX-512 alone, 0.03 against 0.15.
-    ``PERFCAP_PRECISION=bf16|fp32`` overrides."""
-    env = os.environ.get("PERFCAP_PRECISION", "").lower()
-    if env in ("bf16", "fp32"):
-        return env == "bf16"
-    return bf16_units() != "no bf16 units"
+    ``PERFCAP_PRECISION=bf16|fp32`` overrides (:func:`precision_override`)."""
+    env = precision_override()
+    return bf16_units() != "no bf16 units" if env is None else env == "bf16"
+
+
+def precision_override() -> str | None:
+    """``PERFCAP_PRECISION``: ``"bf16"``, ``"fp32"``, or ``None`` for ``auto`` or unset (the CPU's flags
+    decide); any other value is a user error."""
+    env = os.environ.get("PERFCAP_PRECISION", "").strip().lower()
+    if env in ("", "auto"):
+        return None
+    if env not in ("bf16", "fp32"):
+        raise PerfcapError(f"PERFCAP_PRECISION must be bf16, fp32 or auto (got {env[:20]!r})")
+    return env
 
 
 def precision_name(bf16: bool) -> str:

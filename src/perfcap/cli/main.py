@@ -18,6 +18,7 @@ import threading
 from typing import NoReturn
 
 from perfcap.cli.common import Parser
+from perfcap.config import precision_override
 from perfcap.errors import PerfcapError, no_such
 
 STAGES = ("body", "face", "speech", "view")
@@ -112,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        precision_override()  # a bad PERFCAP_PRECISION is said before a command writes anything
         return int(args.func(args) or 0)
     except PerfcapError as e:
         print(f"perfcap: error: {e}", file=sys.stderr)
