@@ -209,3 +209,26 @@ def test_solve_batch_in_two_local_processes(cmu, tmp_path):
     outcomes = solve_batch([str(p) for p in cmu], tmp_path / "jobs", cfg=SolveConfig(refine=False), jobs=2)
     assert [o.status for o in outcomes] == ["solved", "solved"], [o.error for o in outcomes]
     assert read_bvh(tmp_path / "jobs" / "take0.bvh").num_frames == 180
+
+
+def test_the_configuration_check_compares_after_a_marker_fit_on_a_real_take(solver):
+    """The second half of the real HDM05 take: the network's offsets and the fit's explain the markers
+    almost equally before a marker fit (median 41.3 against 41.0 mm), and the fit's, which the first rule
+    kept, solve it worse. Compared after one marker fit of each, the network's are kept: the take's marker
+    error drops from 41 to 29 mm (measured on an AMD EPYC)."""
+    from perfcap.body.c3d import take_frames
+
+    whole, rate = take_frames(shared_path("data", "mocap", "real", "HDM_mm_01-02_03_120.c3d"), solver.layout)
+    x, miss = whole.read(len(whole) // 2, len(whole))
+    err = {}
+    for rule in ("marker_fit", "network"):
+        res = solve(solver, x, miss, rate, SolveConfig(calibrate_check_by=rule), keep=False)
+        err[rule] = res.summary()["marker_error_mm"]["mean"]
+    assert err["marker_fit"] < 32.0 < 38.0 < err["network"], err
+
+
+def test_the_check_rule_is_one_of_two(tmp_path):
+    p = tmp_path / "solve.toml"
+    p.write_text('calibrate_check_by = "median"\n')
+    with pytest.raises(PerfcapError, match="calibrate_check_by must be marker_fit or network"):
+        SolveConfig.load(p)

@@ -83,6 +83,11 @@ class SolveConfig:
     # Where the first pass does not know the motion, the network follows it: "fit" also solves with the
     # offsets of the fit and keeps whichever explains the markers better after its second pass.
     calibrate_net_check: str = "fit"
+    # How the check compares them: "marker_fit", the mean marker error after one marker fit on the plan's
+    # bone frames (the winner's fit then measures the bones); "network", the median error of the
+    # network's pose alone (v3's first rule; on half of a real HDM05 take the two tied at 41.3 / 41.0 mm
+    # and the fit's offsets, the worse, won: 41.1 mm against 29.0 after the solve).
+    calibrate_check_by: str = "marker_fit"
     measure_bones: bool = True  # limb lengths from the markers after one marker fit (with refine)
     bone_frames: int = 500  # of the plan's frames
     # Outliers.
@@ -131,6 +136,8 @@ class SolveConfig:
             raise PerfcapError(f"{path}: gap_fill must be one of {', '.join(FILLS)}")
         if cfg.calibrate_net_check not in ("fit", "none"):
             raise PerfcapError(f"{path}: calibrate_net_check must be fit or none")
+        if cfg.calibrate_check_by not in ("marker_fit", "network"):
+            raise PerfcapError(f"{path}: calibrate_check_by must be marker_fit or network")
         return cfg
 
     def to_dict(self) -> dict:
@@ -563,7 +570,9 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
 
     The configuration: ``config [M, K, 3]`` when known; an ``actor``'s (:mod:`perfcap.body.actor`, with
     its bone lengths); else the layout's mean, calibrated on the take with ``cfg.calibrate`` (by the
-    configuration network with ``cfg.calibrate_net`` where the file has one, :func:`estimate_config`). Bone
+    configuration network with ``cfg.calibrate_net`` where the file has one, :func:`estimate_config`; with
+    ``cfg.calibrate_net_check``, the fit's offsets tried beside it and the better kept, compared as
+    ``cfg.calibrate_check_by`` says). Bone
     lengths (without an actor): the network's medians (:func:`actor_skeleton`), then with
     ``cfg.measure_bones`` and ``cfg.refine`` the limbs measured from the markers after one marker fit
     on up to ``cfg.bone_frames`` of those frames (:func:`perfcap.body.refine.calibrate_bones`; one
@@ -584,9 +593,22 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
         return TakePlan(reference, actor.config.copy(), actor.skeleton, lo, hi)
     calibrate = config is None and cfg.calibrate
     cfg_z = solver.layout.offsets if config is None else np.asarray(config, dtype=np.float64)
+    # Spread-out sample frames are no sequence: no smoothing of the corrections across them; and eight
+    # lengths (or a choice between two configurations) need far fewer frames than the plan's sample.
+    b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.bone_frames)).astype(np.int64))
+    x_b, inl_b = x_idx[b], inl.numpy()[b]
+    kw = {**_refine_kw(cfg, rate_hz), "step": 1, "smooth_frames": 1, "ref_frames": 1}
+
+    def sample_fit(z: np.ndarray, g_rot: np.ndarray, g_pos: np.ndarray):
+        """The network's bone lengths and one marker fit of its pose on the bone frames."""
+        skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
+        local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
+        return skel, refine_pose(skel, solver.layout, z, local, root_pos, x_b, inl_b, solver.root_joint, **kw)
+
     frame: dict = {}
     g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch, first=True,
                               local=frame)
+    fitted = None  # the chosen configuration's (skeleton, fit), where the check made one
     by_net = calibrate and cfg.calibrate_net and solver.config_net is not None
     if by_net:
         z_net = estimate_config(solver, x, inl, g_rot, g_pos, frame, cfg.calibrate_net_frames, bf16)
@@ -594,26 +616,27 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
         if cfg.calibrate_net_check == "fit":
             tried.append(calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
                                           cfg.calibrate_max_cm))
+        after_fit = len(tried) > 1 and cfg.refine and cfg.calibrate_check_by == "marker_fit"
         best = None
         for z in tried:
             r, p = _raw_solve(solver, x, inl, reference, z, bf16, batch=cfg.network_batch)
-            err = float(np.median(marker_errors(solver.layout, z, r, p, x_idx, ~inl.numpy())))
+            if after_fit:
+                sk, fit = sample_fit(z, r, p)
+                gr, gp = fk(fit[0], local_positions(sk.offsets, fit[1], solver.root_joint), sk.parents)
+                err = float(np.mean(marker_errors(solver.layout, z, gr, gp, x_b, ~inl_b)))
+            else:
+                sk, fit = None, None
+                err = float(np.median(marker_errors(solver.layout, z, r, p, x_idx, ~inl.numpy())))
             if best is None or err < best[0]:
-                best = (err, z, r, p)
-        _, cfg_z, g_rot, g_pos = best
+                best = (err, z, r, p, (sk, fit) if after_fit else None)
+        _, cfg_z, g_rot, g_pos, fitted = best
     for _ in range(cfg.calibrate_rounds if calibrate and not by_net else 0):
         cfg_z = calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
                                  cfg.calibrate_max_cm)
         g_rot, g_pos = _raw_solve(solver, x, inl, reference, cfg_z, bf16, batch=cfg.network_batch)
     skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
     if cfg.measure_bones and cfg.refine:
-        # Spread-out sample frames are no sequence: no smoothing of the corrections across them; and
-        # eight lengths need far fewer frames than the plan's sample.
-        b = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.bone_frames)).astype(np.int64))
-        local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
-        x_b, inl_b = x_idx[b], inl.numpy()[b]
-        kw = {**_refine_kw(cfg, rate_hz), "step": 1, "smooth_frames": 1, "ref_frames": 1}
-        fit = refine_pose(skel, solver.layout, cfg_z, local, root_pos, x_b, inl_b, solver.root_joint, **kw)
+        skel, fit = fitted or sample_fit(cfg_z, g_rot, g_pos)
         skel = calibrate_bones(skel, solver.layout, cfg_z, *fit, x_b, inl_b, solver.root_joint)
     return TakePlan(reference, cfg_z, skel, lo, hi)
 
