@@ -224,6 +224,11 @@ def test_the_configuration_check_compares_after_a_marker_fit_on_a_real_take(solv
     for rule in ("marker_fit", "network"):
         res = solve(solver, x, miss, rate, SolveConfig(calibrate_check_by=rule), keep=False)
         err[rule] = res.summary()["marker_error_mm"]["mean"]
+        by_marker = res.summary()["marker_error_by_marker_mm"]
+        assert list(by_marker) == solver.layout.names
+        # The shin marker this studio places far from the layout's place stands out, as it should.
+        worst = dict(res.worst_markers(3))
+        assert worst.get("RSHN", 0.0) > 3 * np.median(list(by_marker.values())), res.worst_markers()
     assert err["marker_fit"] < 32.0 < 38.0 < err["network"], err
 
 

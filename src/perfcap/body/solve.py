@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import gzip
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -753,16 +753,22 @@ def bvh_layout(skel: Skeleton, root_joint: int) -> list[list[str]]:
             for j in range(skel.num_joints)]
 
 
-def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, global_pos: np.ndarray,
-                  positions: np.ndarray, missing: np.ndarray) -> np.ndarray:
-    """Marker reconstruction error (mm) of the observed samples ``[n]``: markers re-synthesized from the
-    solved joints (``[F, J, 3, 3]``, ``[F, J, 3]`` cm) and the configuration ``[M, K, 3]``, against the
-    observed positions ``[F, M, 3]`` where not ``missing [F, M]``."""
+def marker_error_frames(layout: Layout, config: np.ndarray, global_rot: np.ndarray, global_pos: np.ndarray,
+                        positions: np.ndarray) -> np.ndarray:
+    """Marker reconstruction error (mm) ``[F, M]``: markers re-synthesized from the solved joints
+    (``[F, J, 3, 3]``, ``[F, J, 3]`` cm) and the configuration ``[M, K, 3]``, against the positions
+    ``[F, M, 3]`` (missing samples included: mask them)."""
     from perfcap.body.synth import lbs_layout
 
     f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731 - mm of error need no float64
     x = lbs_layout(f32(global_rot), f32(global_pos), layout, f32(config))
-    return (np.linalg.norm(x - positions, axis=-1)[~missing] * 10.0).astype(np.float32)
+    return (np.linalg.norm(x - positions, axis=-1) * 10.0).astype(np.float32)
+
+
+def marker_errors(layout: Layout, config: np.ndarray, global_rot: np.ndarray, global_pos: np.ndarray,
+                  positions: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    """:func:`marker_error_frames` of the observed samples, ``[n]`` mm (not ``missing [F, M]``)."""
+    return marker_error_frames(layout, config, global_rot, global_pos, positions)[~missing]
 
 
 @dataclass
@@ -775,6 +781,10 @@ class SolveResult:
     plan: TakePlan  # the configuration and skeleton the take was solved with
     cfg: SolveConfig
     solution: Solution | None  # None unless kept
+    # Mean reconstruction error (mm) of each marker's observed samples, by name (NaN: never seen). A
+    # marker far above the rest is usually placed elsewhere than the layout says (real HDM05: its right
+    # shin marker 108 mm against 20-25 for most).
+    marker_error_by_marker_mm: dict[str, float] = field(default_factory=dict)
 
     @property
     def skeleton(self) -> Skeleton:
@@ -787,7 +797,14 @@ class SolveResult:
         return {"frames": self.frames, "used_fraction": self.used,
                 "marker_error_mm": {"mean": e.mean(), "median": e.percentile(50), "p90": e.percentile(90),
                                     "p99": e.percentile(99)},
+                "marker_error_by_marker_mm": {k: (round(v, 2) if np.isfinite(v) else None)
+                                              for k, v in self.marker_error_by_marker_mm.items()},
                 "precision": precision_name(self.cfg.bf16()), "solve_config": self.cfg.to_dict()}
+
+    def worst_markers(self, n: int = 3) -> list[tuple[str, float]]:
+        """The ``n`` markers of highest mean reconstruction error, ``(name, mm)``, worst first."""
+        seen = [(k, v) for k, v in self.marker_error_by_marker_mm.items() if np.isfinite(v)]
+        return sorted(seen, key=lambda kv: -kv[1])[:n]
 
 
 class _BvhStream:
@@ -842,6 +859,8 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
     plan = plan_take(solver, take, rate_hz, cfg, config, actor)
     f = len(take)
     used, errs, chunks = 0, ErrorStats(), []
+    m = solver.layout.num_markers
+    err_sum, err_n = np.zeros(m), np.zeros(m, np.int64)
     with contextlib.ExitStack() as stack:
         writer = None
         if out is not None and whole is None:
@@ -852,7 +871,10 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
             if writer:
                 writer.write(c)
             used += int(c.inliers.sum())
-            errs.add(marker_errors(solver.layout, plan.config, c.global_rot, c.global_pos, c.positions, c.missing))
+            e = marker_error_frames(solver.layout, plan.config, c.global_rot, c.global_pos, c.positions)
+            errs.add(e[~c.missing])
+            err_sum += np.where(c.missing, 0.0, e).sum(0)
+            err_n += (~c.missing).sum(0)
             if keep:
                 chunks.append(c)
     sol = None
@@ -864,4 +886,5 @@ def solve(solver: LoadedSolver, positions: np.ndarray | TakeFrames, missing: np.
         kw = {"used": (solver.layout.names, sol.inliers)} if whole is gltf.write_skeleton else {}  # for the viewer
         whole(out, sol.skeleton, sol.local_rot, local_positions(sol.skeleton.offsets, sol.root_pos, solver.root_joint),
               rate_hz, inputs, **kw)
-    return SolveResult(f, used / (f * solver.layout.num_markers), errs, plan, cfg, sol)
+    by_marker = np.where(err_n > 0, err_sum / np.maximum(err_n, 1), np.nan)
+    return SolveResult(f, used / (f * m), errs, plan, cfg, sol, dict(zip(solver.layout.names, by_marker.tolist())))

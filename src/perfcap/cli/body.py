@@ -140,9 +140,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
     res = solve(solver, take, None, rate_hz, cfg, actor=actor, out=args.output, inputs=(args.take,),
                 keep=bool(args.preview), progress=True)
     e = res.summary()["marker_error_mm"]
+    worst = ", ".join(f"{n} {v:.0f}" for n, v in res.worst_markers())
     print(f"wrote {args.output}: {res.frames} frames at {rate_hz:g} Hz, {res.used * 100:.1f} % of marker "
           f"samples used; marker reconstruction error mean {e['mean']:.1f} mm, median {e['median']:.1f}, "
-          f"p90 {e['p90']:.1f}")
+          f"p90 {e['p90']:.1f}; worst markers (mean mm) {worst}")
     if args.report:
         doc = {"take": str(args.take), "actor": args.actor, **res.summary()}
         write_text_atomic(args.report, json.dumps(doc, indent=1) + "\n", inputs=[args.take])
