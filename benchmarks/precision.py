@@ -31,15 +31,14 @@ def best_ms(fn, repeat: int) -> float:
 
 
 def body(bf16: bool):
-    from perfcap.body.solve import load_solver
+    from perfcap.body.solve import load_solver, run_network
 
-    model = load_solver().model
-    x = torch.randn(4096, model.cfg.in_dim)  # run_network's chunk of frames
-
-    def call():
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            return model.denormalize(model(x))
-    return call
+    solver = load_solver()
+    lay = solver.layout
+    x = torch.randn(4096, lay.num_markers, 3) * 30  # local markers, cm: one network_batch of frames
+    vis = torch.ones(4096, lay.num_markers, dtype=torch.bool)
+    cfg = torch.as_tensor(lay.weights[..., None] * lay.offsets, dtype=torch.float32)
+    return lambda: run_network(solver, x, vis, cfg, chunk=4096, bf16=bf16)
 
 
 def face_net(path, loader, batch: int, bf16: bool, wrap=None):

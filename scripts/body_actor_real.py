@@ -3,7 +3,7 @@
 ``.venv/bin/python scripts/body_actor_real.py [--report reports/body/real_actor.json]``
 
 Each real capture of the standard 41-marker set in ``../shared/data/mocap/real`` (CMU 85_02, HDM05
-mm_01-02_03) is cut in two halves, written as C3Ds: ``perfcap body calibrate`` on the first half, then
+mm_01-02_03) is cut in two halves, written as marker files (.npz): ``perfcap body calibrate`` on the first half, then
 ``perfcap body solve`` on the second, once self-calibrated (the default) and once with ``--actor``. No joint
 ground truth exists for real markers: the figures are the marker reconstruction error of each solve (mm,
 markers re-synthesized from the solved joints and the configuration used, against the observed ones) and
@@ -23,26 +23,20 @@ import numpy as np
 from perfcap.anim.bvh import read_bvh
 from perfcap.anim.io import write_text_atomic
 from perfcap.anim.skeleton import fk
+from perfcap.body.c3d import MarkerTake, read_markers, write_markers
 from perfcap.cli.main import main as perfcap
 from perfcap.config import cpu_name, shared_path
 
 TAKES = ("85_02.c3d", "HDM_mm_01-02_03_120.c3d")
 
 
-def write_half(src: Path, out: Path, first: bool) -> int:
-    import ezc3d
-
-    c3d = ezc3d.c3d(str(src))
-    pts = c3d["data"]["points"]
-    n = pts.shape[2] // 2
-    part = pts[:, :, :n] if first else pts[:, :, n:]
-    c = ezc3d.c3d()
-    c["parameters"]["POINT"]["RATE"]["value"] = list(c3d["parameters"]["POINT"]["RATE"]["value"])
-    c["parameters"]["POINT"]["LABELS"]["value"] = list(c3d["parameters"]["POINT"]["LABELS"]["value"])
-    c["parameters"]["POINT"]["UNITS"]["value"] = list(c3d["parameters"]["POINT"]["UNITS"]["value"])
-    c["data"]["points"] = part
-    c.write(str(out))
-    return part.shape[2]
+def write_halves(src: Path, first: Path, second: Path) -> tuple[int, int]:
+    """The capture's two halves as marker files (:func:`perfcap.body.c3d.write_markers`); their frames."""
+    take = read_markers(src)
+    n = take.num_frames // 2
+    for out, part in ((first, slice(0, n)), (second, slice(n, None))):
+        write_markers(out, MarkerTake(take.names, take.positions[part], take.missing[part], take.rate_hz))
+    return n, take.num_frames - n
 
 
 def joints_cm(path: Path) -> np.ndarray:
@@ -62,8 +56,8 @@ def main() -> None:
         for name in TAKES:
             stem = Path(name).stem
             src = shared_path("data", "mocap", "real", name)
-            cal, test = d / f"{stem}_cal.c3d", d / f"{stem}_test.c3d"
-            n_cal, n_test = write_half(src, cal, True), write_half(src, test, False)
+            cal, test = d / f"{stem}_cal.npz", d / f"{stem}_test.npz"
+            n_cal, n_test = write_halves(src, cal, test)
             actor = d / f"{stem}_actor.json"
             assert perfcap(["body", "calibrate", str(cal), "-o", str(actor)]) == 0
             row = {"calibration_frames": n_cal, "solved_frames": n_test}

@@ -6,6 +6,7 @@ commands work from any working directory of a checkout.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -29,7 +30,9 @@ def shared_path(*parts: str, must_exist: bool = True) -> Path:
     return p
 
 
+@functools.lru_cache(maxsize=1)
 def _cpu_info() -> str:
+    """``/proc/cpuinfo`` (read once: every solve and eye reader asks for the precision)."""
     try:
         return Path("/proc/cpuinfo").read_text()
     except OSError:

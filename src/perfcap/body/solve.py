@@ -620,15 +620,15 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
         best = None
         for z in tried:
             r, p = _raw_solve(solver, x, inl, reference, z, bf16, batch=cfg.network_batch)
-            if after_fit:
-                sk, fit = sample_fit(z, r, p)
-                gr, gp = fk(fit[0], local_positions(sk.offsets, fit[1], solver.root_joint), sk.parents)
+            fit = sample_fit(z, r, p) if after_fit else None  # (skeleton, (local_rot, root_pos))
+            if fit is not None:
+                sk, (lr, rp) = fit
+                gr, gp = fk(lr, local_positions(sk.offsets, rp, solver.root_joint), sk.parents)
                 err = float(np.mean(marker_errors(solver.layout, z, gr, gp, x_b, ~inl_b)))
             else:
-                sk, fit = None, None
                 err = float(np.median(marker_errors(solver.layout, z, r, p, x_idx, ~inl.numpy())))
             if best is None or err < best[0]:
-                best = (err, z, r, p, (sk, fit) if after_fit else None)
+                best = (err, z, r, p, fit)
         _, cfg_z, g_rot, g_pos, fitted = best
     for _ in range(cfg.calibrate_rounds if calibrate and not by_net else 0):
         cfg_z = calibrate_config(solver.layout, g_rot, g_pos, x_idx, inl.numpy(), cfg.calibrate_shrink,
