@@ -204,11 +204,13 @@ def _train_rig(a: argparse.Namespace) -> int:
     cfg = RigTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
                          threads=a.threads, eval_every=a.eval_every, model=RigConfig(size=a.size),
                          real_frac=a.real_frac if real is not None else 0.0)
-    s = train_rig(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, real=real)
+    if a.init:
+        require_file(a.init)
+    s = train_rig(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, real=real, init=a.init)
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
-        export_rig(src, a.export, val_dir=a.val)
+        export_rig(src, a.export, val_dir=a.val, eyes_from=a.init)
         print(f"exported {src} -> {a.export}")
     print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
     return 0
@@ -367,6 +369,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--real-labels", default=str(DEFAULT_LABELS),
                    help="that video's landmarks (default: the shipped franck labels)")
     q.add_argument("--real-frac", type=float, default=0.2, help="share of each batch from --real-video")
+    q.add_argument("--init", help="fine-tune: start from this rig model's face network (e.g. models/face/rig.pt); "
+                                  "its eye network joins --export unchanged")
     _training_args(q, "runs/face_rig", steps=5000, batch=96)
     q.set_defaults(func=_train_rig)
 

@@ -38,7 +38,7 @@ from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
 from perfcap.face.train import (Schedule, _lr, begin_training, descend, export_model, finish_training, load_net,
                                progress_bar, save_checkpoint)
-from perfcap.modelfile import plain
+from perfcap.modelfile import load_checkpoint, plain
 
 
 @dataclass
@@ -245,8 +245,12 @@ def real_frames(video: str | os.PathLike, labels, every: int = 2) -> tuple[np.nd
 
 def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: RigTrainConfig,
               resume: bool = True, progress: bool = True, real_backgrounds: bool = True,
-              real: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+              real: tuple[np.ndarray, np.ndarray] | None = None, init: str | os.PathLike | None = None) -> dict:
     """Train; returns a summary dict (also written to ``out_dir/summary.json``).
+
+    ``init``: a shipped rig model or a training checkpoint to start from (fine-tuning): its face network's
+    weights and :class:`RigConfig` replace ``cfg.model``; the optimiser and the schedule start fresh. An
+    existing ``ckpt.pt`` in ``out_dir`` (with ``resume``) still wins, so an interrupted fine-tune goes on.
 
     ``real``: ``(images, points)`` of a real actor (:func:`real_frames`); ``cfg.real_frac`` of each batch
     are crops of them, supervised on their landmarks 17-67 only (the jaw contour is defined differently by
@@ -261,13 +265,22 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
         from perfcap.face.synth import franck_backgrounds
 
         frames = franck_backgrounds()
+    start = None
+    if init is not None:
+        start, _ = load_rig(init)
+        cfg.model = start.cfg
     model = RigNet(cfg.model)
+    if start is not None:
+        model.load_state_dict(start.state_dict())  # float32 copies (a shipped model stores fp16)
+        del start
     ck = out / "ckpt.pt"
     opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, "a perfcap face rig training checkpoint")
     aug = AugmentConfig()
     s = cfg.model.size
     meta = {"train": [str(d) for d in train_dirs], "val": str(val_dir), "train_renders": len(tr),
             "val_renders": len(va), "names": tr.names}
+    if init is not None:
+        meta["init"] = Path(init).name
 
     def save(path: Path) -> None:
         save_checkpoint(path, model, opt, rng, cfg, meta, step, best, history, t_spent)
@@ -364,15 +377,23 @@ def floors(w: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True,
-               val_dir: str | os.PathLike | None = None) -> Path:
+               val_dir: str | os.PathLike | None = None, eyes_from: str | os.PathLike | None = None) -> Path:
     """The shipped form of a checkpoint: weights (fp16 when ``half``), config, control names, history, and
-    the per-control floors (:func:`calibrate`) measured on the validation renders ``val_dir``."""
+    the per-control floors (:func:`calibrate`) measured on the validation renders ``val_dir``; with
+    ``eyes_from`` (a rig model file with an eye network, e.g. the one a fine-tune started from) its eye
+    network and floors join the file unchanged."""
+    eyes = None
+    if eyes_from is not None:
+        eyes = load_checkpoint(eyes_from, "a perfcap face rig model").get("eyes")
     export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
-    if val_dir is None:
+    if val_dir is None and eyes is None:
         return Path(out)
     model, pkg = load_rig(out)  # calibrated as shipped: with the fp16 weights
-    pkg["meta"]["dead_zone"] = calibrate(model, load_renders([val_dir])).tolist()
-    pkg["meta"]["dead_zone_from"] = str(val_dir)
+    if val_dir is not None:
+        pkg["meta"]["dead_zone"] = calibrate(model, load_renders([val_dir])).tolist()
+        pkg["meta"]["dead_zone_from"] = str(val_dir)
+    if eyes is not None:
+        pkg["eyes"] = eyes
     with atomic_path(out) as tmp:
         torch.save(plain(pkg), tmp)
     return Path(out)
