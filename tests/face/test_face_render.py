@@ -135,6 +135,23 @@ def test_expression_sampler_is_sparse_and_correlated(mesh):
     assert (w[:, n.index("eyeBlink_L")] > 0.8).mean() > 0.05
 
 
+
+def test_smiles_that_show_the_teeth_raise_the_upper_lip_and_leave_other_seeds_alone(mesh):
+    """``teeth``: broad smiles part the lips by the upper lip, not the jaw; at 0 a seed draws what it drew
+    before the option (the rig cards' validation and test renders stay the same faces)."""
+    from perfcap.face.synth import ExpressionSampler
+
+    n = mesh.names
+    plain = np.stack([ExpressionSampler(mesh.names)(rng) for rng in [np.random.default_rng(5)] for _ in range(2000)])
+    again = np.stack([ExpressionSampler(mesh.names, teeth=0.0)(rng) for rng in [np.random.default_rng(5)] for _ in range(2000)])
+    teeth = np.stack([ExpressionSampler(mesh.names, teeth=0.5)(rng) for rng in [np.random.default_rng(5)] for _ in range(2000)])
+    assert np.array_equal(plain, again)
+    smile, up = n.index("mouthSmile_L"), n.index("mouthUpperUp_L")
+    broad = teeth[:, smile] > 0.5
+    assert (teeth[broad, up] > 0.2).mean() > 0.3 and (plain[plain[:, smile] > 0.5, up] > 0.2).mean() < 0.1
+    shown = broad & (teeth[:, up] > 0.3)
+    assert np.median(teeth[shown, n.index("jawOpen")]) < 0.3  # the jaw barely open under the raised lip
+
 def test_render_cli_writes_images_weights_and_a_sheet(tmp_path):
     out = tmp_path / "r"
     r = subprocess.run([sys.executable, "-m", "perfcap", "face", "render", "--n", "6", "--seed", "3", "-o", str(out),

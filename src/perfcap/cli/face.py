@@ -143,7 +143,10 @@ def _render(a: argparse.Namespace) -> int:
     from perfcap.face.synth import generate, save_renders
 
     positive("--n", a.n)
-    data = generate(a.n, seed=a.seed, size=a.size, real_backgrounds=not a.no_real_backgrounds, progress=not a.quiet)
+    if not 0.0 <= a.teeth <= 1.0:
+        raise PerfcapError(f"--teeth must lie in 0..1, not {a.teeth}")
+    data = generate(a.n, seed=a.seed, size=a.size, real_backgrounds=not a.no_real_backgrounds, progress=not a.quiet,
+                    teeth=a.teeth)
     paths = save_renders(data, a.output, pngs=a.png)
     print(f"rendered {a.n} faces ({a.size} px) -> {a.output} ({', '.join(p.name for p in paths)})")
     return 0
@@ -400,6 +403,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", type=int, default=0, help="the draws (training, validation and test sets differ)")
     q.add_argument("--size", type=int, default=144, help="rendered window side in pixels")
     q.add_argument("--png", action="store_true", help="also one PNG per face and a labels.csv")
+    q.add_argument("--teeth", type=float, default=0.0,
+                   help="share of smiles that part the lips over the teeth (upper lip raised, jaw barely open); "
+                        "0 gives each seed the faces it gave before (the rig cards' validation and test renders)")
     q.add_argument("--no-real-backgrounds", action="store_true",
                    help="plain, noise and ramp backgrounds only (no frames of ../shared's franck.mp4)")
     q.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -71,10 +71,17 @@ def speech_mouth_pool(n_sentences: int = 150, fps: float = 30.0, seed: int = 0) 
 
 
 class ExpressionSampler:
-    """Sparse, correlated expression weights ``[53]`` (ICT order) in 0..1."""
+    """Sparse, correlated expression weights ``[53]`` (ICT order) in 0..1.
 
-    def __init__(self, names: list[str], mouth: tuple[list[str], np.ndarray] | None = None):
+    ``teeth``: the share of smiles that part the lips over the teeth the way a broad smile does, by the
+    upper lip raised (``mouthUpperUp``) and the lower lip lowered, the jaw barely open. Without them a
+    network can only read lips parted in a smile as ``jawOpen`` (on a real broad smile it read 0.35 where
+    MediaPipe reads 0.1 and ``mouthUpperUp`` 0.8). At 0 no draw is made for it, so a seed gives the faces it
+    gave before the option (the validation and test renders of the rig's cards)."""
+
+    def __init__(self, names: list[str], mouth: tuple[list[str], np.ndarray] | None = None, teeth: float = 0.0):
         self.names = names
+        self.teeth = teeth
         self.ix = {n: i for i, n in enumerate(names)}
         self.mouth_names, self.mouth = mouth if mouth is not None else ([], np.zeros((0, 0)))
         self.mouth_cols = [self.ix[n] for n in self.mouth_names]
@@ -106,6 +113,10 @@ class ExpressionSampler:
             self._pair(w, "cheekSquint", s * rng.uniform(0, 0.8), rng)
             if rng.random() < 0.5:
                 self._pair(w, "eyeSquint", s * rng.uniform(0, 0.6), rng)
+            if self.teeth and rng.random() < self.teeth:
+                self._pair(w, "mouthUpperUp", s * rng.uniform(0.4, 1.0), rng)
+                self._pair(w, "mouthLowerDown", s * rng.uniform(0, 0.7), rng)
+                w[self.ix["jawOpen"]] = min(w[self.ix["jawOpen"]], rng.uniform(0, 0.1))
         if rng.random() < 0.1:
             self._pair(w, "mouthFrown", rng.uniform(0.2, 1.0), rng)
         if rng.random() < 0.08:
@@ -153,9 +164,10 @@ class SceneSampler:
     """Draws :class:`Scene` s; ``backgrounds`` are real frames (RGB uint8) with their face boxes
     ``[x0, y0, x1, y1]`` (patches are taken outside them)."""
 
-    def __init__(self, mesh: HeadMesh, mouth=None, backgrounds: list[tuple[np.ndarray, np.ndarray]] = ()):
+    def __init__(self, mesh: HeadMesh, mouth=None, backgrounds: list[tuple[np.ndarray, np.ndarray]] = (),
+                 teeth: float = 0.0):
         self.mesh = mesh
-        self.expr = ExpressionSampler(mesh.names, mouth)
+        self.expr = ExpressionSampler(mesh.names, mouth, teeth)
         self.backgrounds = list(backgrounds)
 
     def __call__(self, rng: np.random.Generator) -> Scene:
@@ -281,12 +293,13 @@ def franck_backgrounds(n: int = 40) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def generate(n: int, seed: int, size: int = 144, mouth_sentences: int = 150, real_backgrounds: bool = True,
-             progress: bool = False) -> dict[str, np.ndarray]:
+             progress: bool = False, teeth: float = 0.0) -> dict[str, np.ndarray]:
     """Render ``n`` samples (one process): ``{"images" [n, S, S, 3] uint8, "landmarks" [n, 68, 2],
-    "weights" [n, 53], "pose" [n, 6], "camera" [n, 3], "names", "pose_names"}``."""
+    "weights" [n, 53], "pose" [n, 6], "camera" [n, 3], "names", "pose_names"}``; ``teeth``: the share of
+    smiles that show the teeth (:class:`ExpressionSampler`)."""
     mesh = HeadMesh()
     frames = franck_backgrounds() if real_backgrounds else []
-    sampler = SceneSampler(mesh, speech_mouth_pool(mouth_sentences, seed=seed), frames)
+    sampler = SceneSampler(mesh, speech_mouth_pool(mouth_sentences, seed=seed), frames, teeth)
     renderer = Renderer(size, size, mesh.triangles)
     rng = np.random.default_rng(seed)
     out = {"images": np.zeros((n, size, size, 3), np.uint8), "landmarks": np.zeros((n, 68, 2), np.float32),
