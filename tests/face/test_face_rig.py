@@ -292,6 +292,16 @@ def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(t
     bare = {k: v for k, v in pkg.items() if k != "eyes"}
     torch.save(bare, tmp_path / "bare.pt")
     assert RigTracker(tmp_path / "bare.pt").eyes is None  # a rig file without eyes reads them from the face
+    # fine-tuning starts from a rig file's eye network (one step at a negligible rate: the shipped weights)
+    r = cli(*args[:5], tmp_path / "tuned", "--init", DEFAULT_RIG, "--steps", 1, "--lr", 1e-12, "--batch", 8,
+            "--threads", 1, "--quiet", "--export", tmp_path / "tuned.pt")
+    assert r.returncode == 0, r.stderr
+    shipped, tuned = torch.load(DEFAULT_RIG, weights_only=True)["eyes"], torch.load(tmp_path / "tuned.pt", weights_only=True)["eyes"]
+    assert tuned["meta"]["init"] == DEFAULT_RIG.name
+    assert max(float((tuned["model"][k].float() - w.float()).abs().max()) for k, w in shipped["model"].items()
+               if w.is_floating_point() and "running_" not in k) < 2e-3
+    r = cli(*args[:5], tmp_path / "none", "--init", tmp_path / "bare.pt", "--steps", 1, "--quiet")
+    assert r.returncode != 0 and "no eye network" in r.stderr and "Traceback" not in r.stderr
     w, _, ok = rig_image(img, t)
     assert ok and np.allclose(w[t.eyes.index], t.eyes.read(img, t.find_still(img)[0]), atol=1e-6)
 

@@ -228,7 +228,9 @@ def _train_eyes(a: argparse.Namespace) -> int:
         require_file(a.rig)
     cfg = EyeTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
                          threads=a.threads, eval_every=a.eval_every, model=EyeConfig(size=a.size))
-    s = train_eyes(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet)
+    if a.init:
+        require_file(a.init)
+    s = train_eyes(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, init=a.init)
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
@@ -381,6 +383,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("renders", nargs="+", help="training folders written by perfcap face render --size 288")
     q.add_argument("--val", required=True, help="validation folder (picks the checkpoint and the floors)")
     q.add_argument("--rig", default=str(DEFAULT_RIG), help="with --export: the rig model the eyes join")
+    q.add_argument("--init", help="fine-tune: start from this rig model's eye network (e.g. models/face/rig.pt)")
     _training_args(q, "runs/face_eyes", steps=8000, batch=128, size=48)
     q.set_defaults(func=_train_eyes)
 

@@ -31,8 +31,8 @@ from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photomet
 from perfcap.face.crop import Crop, crop_matrix, warp
 from perfcap.face.model import EyeConfig, EyeNet
 from perfcap.face.rig_train import Renders, dead_zone, floors, load_renders, render_sets
-from perfcap.face.train import (Schedule, _lr, begin_training, descend, finish_training, net_from, progress_bar,
-                               save_checkpoint, shipped_weights)
+from perfcap.face.train import (Schedule, _lr, begin_training, descend, finish_training, net_from, network_from,
+                               progress_bar, save_checkpoint, shipped_weights)
 from perfcap.modelfile import inference_net, load_checkpoint, plain
 
 EYE_CONTROLS = ("eyeBlink", "eyeLookDown", "eyeLookIn", "eyeLookOut", "eyeLookUp", "eyeSquint", "eyeWide")
@@ -126,19 +126,23 @@ class EyeTrainConfig(Schedule):
 
 
 def train_eyes(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: EyeTrainConfig,
-               resume: bool = True, progress: bool = True) -> dict:
+               resume: bool = True, progress: bool = True, init: str | os.PathLike | None = None) -> dict:
     """Train the eye network on renders (binary cross-entropy on the soft weights, as the face network's);
-    ``best.pt`` is the checkpoint of the lowest validation MAE. Returns a summary (also ``summary.json``)."""
+    ``best.pt`` is the checkpoint of the lowest validation MAE. Returns a summary (also ``summary.json``).
+    ``init``: a rig model file with an eye network (e.g. the shipped one) to fine-tune from; the optimiser
+    and the schedule start fresh, and an existing ``ckpt.pt`` in ``out_dir`` (with ``resume``) still wins."""
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tr, va = render_sets(train_dirs, val_dir)
     cols = _columns(tr.names)
-    model = EyeNet(cfg.model)
+    model = network_from(EyeNet, cfg, eyes_of(init) if init is not None else None)
     ck = out / "ckpt.pt"
     opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, WHAT + " training checkpoint")
     meta = {"train": [str(d) for d in train_dirs], "val": str(val_dir), "train_renders": len(tr),
             "val_renders": len(va), "controls": ALL_NAMES, "size": int(tr.images.shape[1])}
+    if init is not None:
+        meta["init"] = Path(init).name
     bar = progress_bar(cfg.steps, "face eyes train", step, dynamic_ncols=True) if progress else None
     model.train()
     ema = None
@@ -178,6 +182,15 @@ def load_eyes(doc: dict, p: Path) -> EyeNet:
     if model.cfg.n_controls != len(EYE_CONTROLS):
         raise PerfcapError(f"{p}: not {WHAT} ({model.cfg.n_controls} controls an eye, not {len(EYE_CONTROLS)})")
     return model
+
+
+def eyes_of(rig: str | os.PathLike) -> EyeNet:
+    """The eye network of a rig model file (float32, eval mode); a file without one is refused."""
+    p = Path(rig)
+    pkg = load_checkpoint(p, "a perfcap face rig model")
+    if "eyes" not in pkg:
+        raise PerfcapError(f"{p}: this rig model has no eye network to start from")
+    return load_eyes(pkg["eyes"], p)
 
 
 def attach_eyes(rig: str | os.PathLike, eye_ckpt: str | os.PathLike, out: str | os.PathLike,

@@ -37,7 +37,7 @@ from perfcap.face.model import RigConfig, RigNet
 from perfcap.face.pose import Camera, crop_view, head_in_view, head_matrix
 from perfcap.face.synth import background
 from perfcap.face.train import (Schedule, _lr, begin_training, descend, export_model, finish_training, load_net,
-                               progress_bar, save_checkpoint)
+                               network_from, progress_bar, save_checkpoint)
 from perfcap.modelfile import load_checkpoint, plain
 
 
@@ -265,14 +265,7 @@ def train_rig(train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.Pa
         from perfcap.face.synth import franck_backgrounds
 
         frames = franck_backgrounds()
-    start = None
-    if init is not None:
-        start, _ = load_rig(init)
-        cfg.model = start.cfg
-    model = RigNet(cfg.model)
-    if start is not None:
-        model.load_state_dict(start.state_dict())  # float32 copies (a shipped model stores fp16)
-        del start
+    model = network_from(RigNet, cfg, load_rig(init)[0] if init is not None else None)
     ck = out / "ckpt.pt"
     opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, "a perfcap face rig training checkpoint")
     aug = AugmentConfig()

@@ -167,6 +167,17 @@ def begin_training(model: torch.nn.Module, cfg: Schedule, ck: Path, resume: bool
     return opt, rng, st["step"], st["best"], st["history"], st.get("time_s", 0.0)
 
 
+def network_from(net, cfg: Schedule, start: torch.nn.Module | None) -> torch.nn.Module:
+    """A new ``net(cfg.model)`` for training: initialised at random, or, to fine-tune, a copy of ``start``
+    (whose config then replaces ``cfg.model``; float32 copies: a shipped model stores fp16)."""
+    if start is None:
+        return net(cfg.model)
+    cfg.model = start.cfg
+    model = net(cfg.model)
+    model.load_state_dict(start.state_dict())
+    return model
+
+
 def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
                     cfg, meta: dict, step: int, best: float, history: list, t_spent: float) -> None:
     """A resumable training checkpoint of tensors and plain data (it loads with ``weights_only``)."""
@@ -217,10 +228,8 @@ def train(
     va_img = np.stack([imgs[pos[int(f)]] for f in va.frames]) if len(va.frames) else None
     del imgs
 
-    model = LandmarkNet(cfg.model)
-    if start is not None:
-        model.load_state_dict(start.state_dict())  # float32 copies (a shipped model stores fp16)
-        del start
+    model = network_from(LandmarkNet, cfg, start)
+    del start
     ck = out / "ckpt.pt"
     opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, "a perfcap face training checkpoint")
     aug = AugmentConfig() if cfg.augment else AugmentConfig.off()
