@@ -73,14 +73,10 @@ def rig(bf16: bool):
 
 
 def eyes(bf16: bool):
-    from pathlib import Path
-
-    from perfcap.face.eyes import load_eyes
+    from perfcap.face.eyes import eyes_of
     from perfcap.face.rig import DEFAULT_RIG, EYE_BATCH
-    from perfcap.face.rig_train import load_rig
 
-    _, pkg = load_rig(DEFAULT_RIG)
-    return face_net(None, lambda _: (load_eyes(pkg["eyes"], Path(DEFAULT_RIG)), {}), 2 * EYE_BATCH, bf16)
+    return face_net(DEFAULT_RIG, lambda p: (eyes_of(p), {}), 2 * EYE_BATCH, bf16)
 
 
 def speech(bf16: bool):

@@ -15,8 +15,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from perfcap.config import shared_path
-from perfcap.face.evaluate_rig import pearson
-from perfcap.face.reference import shipped, to_ict_names
+from perfcap.face.evaluate_rig import pearson, reference_on
 from perfcap.face.rig import rig_video
 
 
@@ -28,12 +27,11 @@ def main() -> None:
     a = ap.parse_args()
     fig, axes = plt.subplots(len(a.clips), 1, figsize=(14, 3.5 * len(a.clips)), squeeze=False)
     for ax, clip in zip(axes[:, 0], a.clips):
-        ref = shipped(f"more_{clip}_mediapipe")
-        names, scores = to_ict_names(ref.names, ref.scores.astype(np.float32))
         res = rig_video(shared_path("data", "face", "more", "videos", clip + ".mp4"), a.model)
-        rows = {int(f): k for k, f in enumerate(ref.frames)}
-        theirs = scores[[rows.get(int(f), 0) for f in res.frames], names.index("jawOpen")]
-        ours = res.weights[:, res.names.index("jawOpen")]
+        names, scores, ref_found = reference_on(f"more_{clip}_mediapipe", res.frames)
+        theirs = np.where(ref_found, scores[:, names.index("jawOpen")], np.nan)
+        ours = np.where(res.found, res.weights[:, res.names.index("jawOpen")], np.nan)
+        # r over the frames both found, as perfcap face evaluate-rig reports it
         ax.plot(ours, label=f"perfcap jawOpen (r {pearson(ours, theirs):.3f})")
         ax.plot(theirs, label="MediaPipe jawOpen")
         ax.plot(res.weights[:, res.names.index("mouthClose")], label="perfcap mouthClose", alpha=0.5)

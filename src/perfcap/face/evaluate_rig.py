@@ -92,28 +92,35 @@ def compare(names: list[str], values: np.ndarray, found: np.ndarray, ref_names: 
             "mean_r": float(np.mean(finite)) if finite else float("nan"), "per_control_r": per, "blinks": blinks}
 
 
+def reference_on(ref_stem: str, frames: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """MediaPipe's shipped reading ``ref_stem`` (:func:`perfcap.face.reference.shipped`) on the video frames
+    ``frames [N]``: ``(ICT names, scores [N, C], found [N])``; a frame it has no row for is not found."""
+    from perfcap.face.reference import shipped, to_ict_names
+
+    ref = shipped(ref_stem)
+    names, scores = to_ict_names(ref.names, ref.scores.astype(np.float32))
+    rows = {int(f): k for k, f in enumerate(ref.frames)}
+    sel = np.array([rows.get(int(f), -1) for f in frames], np.int64)
+    found = (sel >= 0) & np.where(sel >= 0, ref.found[np.maximum(sel, 0)], False)
+    return names, scores[np.maximum(sel, 0)], found
+
+
 def evaluate_video(video: str | os.PathLike, ref_stem: str, model, method: str = "cnn", landmarks=None,
                    threads: int = 1, test_split: bool = False) -> dict:
     """Rig a whole video the CLI's way and compare it with the shipped MediaPipe reading ``ref_stem``;
     ``test_split``: also over the video's last 10 % alone (for the actor whose frames trained the model)."""
-    from perfcap.face.reference import shipped, to_ict_names
     from perfcap.face.rig import rig_video
 
-    ref = shipped(ref_stem)
     res = rig_video(video, model, method=method, threads=threads, landmarks=landmarks)
-    rn, rv = to_ict_names(ref.names, ref.scores.astype(np.float32))
-    rows = {int(f): k for k, f in enumerate(ref.frames)}
-    sel = np.array([rows.get(int(f), -1) for f in res.frames])
-    ref_found = (sel >= 0) & np.where(sel >= 0, ref.found[np.maximum(sel, 0)], False)
-    out = compare(res.names, res.weights, res.found, rn, rv[np.maximum(sel, 0)], ref_found)
+    rn, rv, ref_found = reference_on(ref_stem, res.frames)
+    out = compare(res.names, res.weights, res.found, rn, rv, ref_found)
     out["fps_processing"] = res.fps_processing
     if test_split:
         from perfcap.face.train import time_split
 
         a, b = time_split(len(res.frames))["test"]
         t = slice(a, b)
-        out["test_split"] = compare(res.names, res.weights[t], res.found[t], rn, rv[np.maximum(sel, 0)][t],
-                                    ref_found[t])
+        out["test_split"] = compare(res.names, res.weights[t], res.found[t], rn, rv[t], ref_found[t])
         out["test_split"]["frames_range"] = [int(res.frames[a]), int(res.frames[b - 1]) + 1]
     return out
 

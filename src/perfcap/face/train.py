@@ -217,8 +217,7 @@ def train(
         if start.cfg.n_points != lab.n_points:
             raise PerfcapError(f"{init}: the model has {start.cfg.n_points} landmarks, the labels have "
                                f"{lab.n_points}; fine-tuning needs the same landmark set")
-        cfg.model = start.cfg
-    cfg.model.n_points = lab.n_points
+    cfg.model.n_points = lab.n_points  # with ``init``, its config replaces cfg.model (network_from)
     # validation: every 4th labelled val frame keeps it quick
     va = va.subset(np.arange(len(va.frames)) % 4 == 0)
     need = np.concatenate([tr.frames, va.frames])
