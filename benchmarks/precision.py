@@ -73,10 +73,10 @@ def rig(bf16: bool):
 
 
 def eyes(bf16: bool):
-    from perfcap.face.eyes import eyes_of
-    from perfcap.face.rig import DEFAULT_RIG, EYE_BATCH
+    from perfcap.face.parts import EYES, part_of
+    from perfcap.face.rig import DEFAULT_RIG, PART_BATCH
 
-    return face_net(DEFAULT_RIG, lambda p: (eyes_of(p), {}), 2 * EYE_BATCH, bf16)
+    return face_net(DEFAULT_RIG, lambda p: (part_of(EYES, p), {}), 2 * PART_BATCH, bf16)
 
 
 def speech(bf16: bool):

@@ -261,84 +261,100 @@ def test_a_mirrored_render_gives_the_mirrored_training_sample():
         assert np.abs(ra * rt.MIRROR_6D - ra).max() > 1e-3 or abs(r.pose[i, 0]) < 1  # a turned head changes
 
 
-def test_eye_network_trains_exports_into_the_rig_and_reads_mirrored_eyes_alike(tmp_path):
-    """``perfcap face train-eyes`` on renders at 288 px, resumed, attached to the shipped rig (its floors
-    measured on the validation renders); the tracker then reads the eye controls with it. A face and its
-    mirror image give the same eye crops, sides swapped (the right eye is mirrored into a left one)."""
+@pytest.mark.parametrize("key", ["eyes", "mouth"])
+def test_part_network_trains_exports_into_the_rig_and_reads_mirrored_faces_alike(tmp_path, key):
+    """``perfcap face train-eyes`` / ``train-mouth`` on renders at 288 px, resumed, attached to the shipped
+    rig (its floors measured on the validation renders); the tracker then reads the part's controls with it,
+    and a fine-tune starts from the exported file. A face and its mirror image give the same eye crops,
+    sides swapped (the right eye is mirrored into a left one), and mirrored mouth crops."""
     import torch
 
-    from perfcap.face import eyes as E
+    from perfcap.face import parts as P
+    from perfcap.face.labels import IBUG68_FLIP
     from perfcap.face.rig import RigTracker, rig_image
     from perfcap.face.rig_train import load_renders
 
-    tr, va, run, out = tmp_path / "tr", tmp_path / "va", tmp_path / "run", tmp_path / "rig_eyes.pt"
+    part = P.PARTS[key]
+    tr, va, run, out = tmp_path / "tr", tmp_path / "va", tmp_path / "run", tmp_path / f"rig_{key}.pt"
     assert cli("render", "--n", 8, "--seed", 3, "--size", 288, "-o", tr, "--quiet").returncode == 0
     assert cli("render", "--n", 4, "--seed", 4, "--size", 288, "-o", va, "--quiet").returncode == 0
-    args = ["train-eyes", tr, "--val", va, "-o", run, "--batch", 8, "--eval-every", 2, "--threads", 1, "--quiet"]
+    args = [f"train-{key}", tr, "--val", va, "-o", run, "--batch", 8, "--eval-every", 2, "--threads", 1, "--quiet"]
     r = cli(*args, "--steps", 2)
     assert r.returncode == 0, r.stderr
     r = cli(*args, "--steps", 4, "--export", out)
     assert r.returncode == 0 and "resumed from" in r.stderr, r.stderr
     pkg = torch.load(out, weights_only=True)
-    assert pkg["format"] == "perfcap-face-rig" and pkg["eyes"]["meta"]["controls"] == E.ALL_NAMES
-    assert len(pkg["eyes"]["meta"]["dead_zone"]) == 14 and pkg["eyes"]["step"] in (2, 4)
-    assert all(v.dtype == torch.float16 for v in pkg["eyes"]["model"].values() if v.is_floating_point())
+    assert pkg["format"] == "perfcap-face-rig" and pkg[key]["meta"]["controls"] == part.names
+    assert len(pkg[key]["meta"]["dead_zone"]) == {"eyes": 14, "mouth": 27}[key] and pkg[key]["step"] in (2, 4)
+    assert all(v.dtype == torch.float16 for v in pkg[key]["model"].values() if v.is_floating_point())
     assert out.stat().st_size < 50e6
 
     v = load_renders([va])
     img = v.images[0]
     t = RigTracker(out)
-    assert t.eyes is not None
-    bare = {k: v for k, v in pkg.items() if k != "eyes"}
+    assert key in t.readers
+    bare = {k: v for k, v in pkg.items() if k != key}
     torch.save(bare, tmp_path / "bare.pt")
-    assert RigTracker(tmp_path / "bare.pt").eyes is None  # a rig file without eyes reads them from the face
-    # fine-tuning starts from a rig file's eye network (one step at a negligible rate: the shipped weights)
-    r = cli(*args[:5], tmp_path / "tuned", "--init", DEFAULT_RIG, "--steps", 1, "--lr", 1e-12, "--batch", 8,
-            "--threads", 1, "--quiet", "--export", tmp_path / "tuned.pt")
+    assert key not in RigTracker(tmp_path / "bare.pt").readers  # a rig file without it reads it from the face
+    # fine-tuning starts from a rig file's part network (one step at a negligible rate: the file's weights)
+    r = cli(*args[:5], tmp_path / "tuned", "--init", out, "--steps", 1, "--lr", 1e-12, "--batch", 8,
+            "--threads", 1, "--quiet", "--export", tmp_path / "tuned.pt", "--rig", out)
     assert r.returncode == 0, r.stderr
-    shipped, tuned = torch.load(DEFAULT_RIG, weights_only=True)["eyes"], torch.load(tmp_path / "tuned.pt", weights_only=True)["eyes"]
-    assert tuned["meta"]["init"] == DEFAULT_RIG.name
-    assert max(float((tuned["model"][k].float() - w.float()).abs().max()) for k, w in shipped["model"].items()
+    start, tuned = pkg[key], torch.load(tmp_path / "tuned.pt", weights_only=True)[key]
+    assert tuned["meta"]["init"] == out.name
+    assert max(float((tuned["model"][k].float() - w.float()).abs().max()) for k, w in start["model"].items()
                if w.is_floating_point() and "running_" not in k) < 2e-3
     r = cli(*args[:5], tmp_path / "none", "--init", tmp_path / "bare.pt", "--steps", 1, "--quiet")
-    assert r.returncode != 0 and "no eye network" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode != 0 and f"no {key} network" in r.stderr and "Traceback" not in r.stderr
     w, _, ok = rig_image(img, t)
-    assert ok and np.allclose(w[t.eyes.index], t.eyes.read(img, t.find_still(img)[0]), atol=1e-6)
-
-    from perfcap.face.labels import IBUG68_FLIP
+    reader = t.readers[key]
+    assert ok and np.allclose(w[reader.index], reader.read(img, t.find_still(img)[0]), atol=1e-6)
 
     pts = v.landmarks[0]
+    flipped = np.ascontiguousarray(img[:, ::-1])
     mirrored = np.stack([img.shape[1] - 1 - pts[:, 0], pts[:, 1]], 1)[list(IBUG68_FLIP)]
-    for a, b in (("L", "R"), ("R", "L")):
-        x = E.eye_input(img, E.eye_crop(pts, a), a, 48)
-        xm = E.eye_input(np.ascontiguousarray(img[:, ::-1]), E.eye_crop(mirrored, b), b, 48)
-        assert np.abs(x - xm).mean() < 0.02
-    c = E.eye_crop(pts, "L")
-    assert np.allclose([c.cx, c.cy], (pts[42] + pts[45]) / 2) and c.size == pytest.approx(
-        E.EYE_MARGIN * np.linalg.norm(pts[45] - pts[42]))
+    if key == "eyes":
+        for a, b in (("L", "R"), ("R", "L")):
+            x = P.part_input(part, img, P.eye_crop(pts, a), a, 48)
+            xm = P.part_input(part, flipped, P.eye_crop(mirrored, b), b, 48)
+            assert np.abs(x - xm).mean() < 0.02
+        c = P.eye_crop(pts, "L")
+        assert np.allclose([c.cx, c.cy], (pts[42] + pts[45]) / 2) and c.size == pytest.approx(
+            P.EYE_MARGIN * np.linalg.norm(pts[45] - pts[42]))
+    else:
+        x = P.part_input(part, img, P.mouth_crop(pts), "", 64)
+        xm = P.part_input(part, flipped, P.mouth_crop(mirrored), "", 64)
+        assert np.abs(x - xm[:, ::-1]).mean() < 0.02
+        c = P.mouth_crop(pts)  # below the nose, the lips inside it
+        assert c.cy > pts[33, 1] and c.size == pytest.approx(P.MOUTH_SIDE * np.linalg.norm(pts[45] - pts[36]))
+        assert (np.abs(pts[48:68] - [c.cx, c.cy]) < c.size / 2).all()
+        # a crop and its mirror image read alike, sides swapped: the reading is the mean of the two readings
+        x = reader.inputs(img, pts)[None]
+        assert np.allclose(reader.read_inputs(x)[0][part.flip_map], reader.read_inputs(x[..., ::-1])[0], atol=1e-6)
+        assert np.abs(reader.read(img, pts)[part.flip_map] - reader.read(flipped, mirrored)).max() < 0.02
 
 
 def test_the_eyes_read_many_frames_at_once_as_each_frame_alone(franck):
-    """``rig_video`` reads the eye network :data:`EYE_BATCH` frames at a time (compiled, fused, in bf16
+    """``rig_video`` reads the eye network :data:`PART_BATCH` frames at a time (compiled, fused, in bf16
     where the CPU has AMX); each frame gets what it reads alone in float32, to 1e-4 in float32 and 0.03 in
     bf16."""
     import torch
 
-    from perfcap.face.eyes import EyeReader
-    from perfcap.face.rig import DEFAULT_RIG, EYE_BATCH, RigTracker
+    from perfcap.face.parts import EYES, PartReader
+    from perfcap.face.rig import DEFAULT_RIG, PART_BATCH, RigTracker
     from perfcap.face.video import iter_frames
 
     t = RigTracker(eyes=False)
-    frames = list(iter_frames(franck, 4400, 4400 + EYE_BATCH + 3))
+    frames = list(iter_frames(franck, 4400, 4400 + PART_BATCH + 3))
     rgbs = dict(frames)
     tracked = [(rgbs[i], p) for i, p, _, _ in t.track_frames(iter(frames)) if p is not None]
     assert len(tracked) == len(frames)
-    alone = EyeReader(t.pkg["eyes"], t.names, DEFAULT_RIG, 1, bf16=False)
+    alone = PartReader(EYES, t.pkg["eyes"], t.names, DEFAULT_RIG, 1, bf16=False)
     want = np.stack([alone.read(rgb, p) for rgb, p in tracked])
     for bf16, tol in ((False, 1e-4), (True, 0.03)):
-        r = EyeReader(t.pkg["eyes"], t.names, DEFAULT_RIG, EYE_BATCH, bf16=bf16)
+        r = PartReader(EYES, t.pkg["eyes"], t.names, DEFAULT_RIG, PART_BATCH, bf16=bf16)
         x = np.stack([r.inputs(rgb, p) for rgb, p in tracked])
-        got = np.concatenate([r.read_inputs(x[:EYE_BATCH]), r.read_inputs(x[EYE_BATCH:])])
+        got = np.concatenate([r.read_inputs(x[:PART_BATCH]), r.read_inputs(x[PART_BATCH:])])
         assert np.abs(got - want).max() < tol, bf16
     assert np.ptp(want[:, 0]) > 0.1  # the frames hold a blink: the readings are not all alike
 

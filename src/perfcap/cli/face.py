@@ -173,7 +173,7 @@ def _rig(a: argparse.Namespace) -> int:
         lab = load_labels(a.landmarks)
     res = rig_video(a.video, a.model, method=a.method, smooth=a.smooth, start=a.start, stop=_stop(a),
                     threads=a.threads, landmarks=lab, progress=not a.quiet, min_score=a.min_score,
-                    eyes=not a.no_eyes, mirror=not a.no_mirror)
+                    eyes=not a.no_eyes, mirror=not a.no_mirror, mouth=not a.no_mouth)
     fmt = SUFFIX_FORMATS[next(x for x in SUFFIX_FORMATS if a.output.lower().endswith(x))]
     if fmt in ("gltf", "usd", "fbx"):  # the ICT head, its 53 shapes animated (the pose stays in the curves)
         write_head(res.to_curves("ict"), a.output, fmt, inputs=[a.video, a.model])
@@ -219,23 +219,23 @@ def _train_rig(a: argparse.Namespace) -> int:
     return 0
 
 
-def _train_eyes(a: argparse.Namespace) -> int:
-    from perfcap.face.eyes import EyeTrainConfig, attach_eyes, train_eyes
-    from perfcap.face.model import EyeConfig
+def _train_part(a: argparse.Namespace) -> int:
+    from perfcap.face.parts import PARTS, PartTrainConfig, attach_part, part_config, train_part
 
+    part = PARTS[a.part]
     if a.export:
         check_suffix(a.export, (".pt",))
         require_file(a.rig)
-    cfg = EyeTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
-                         threads=a.threads, eval_every=a.eval_every, model=EyeConfig(size=a.size))
+    cfg = PartTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
+                          threads=a.threads, eval_every=a.eval_every, model=part_config(part, a.size))
     if a.init:
         require_file(a.init)
-    s = train_eyes(a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, init=a.init)
+    s = train_part(part, a.renders, a.val, a.output, cfg, resume=not a.restart, progress=not a.quiet, init=a.init)
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
-        attach_eyes(a.rig, src, a.export, a.val)
-        print(f"exported {a.rig} with the eyes of {src} -> {a.export}")
+        attach_part(part, a.rig, src, a.export, a.val)
+        print(f"exported {a.rig} with the {part.key} network of {src} -> {a.export}")
     print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
     return 0
 
@@ -359,6 +359,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--names", default="arkit", choices=["arkit", "ict"], help="control names in the output")
     q.add_argument("--no-eyes", action="store_true",
                    help="read the eyes with the face network, not the eye network (faster, cruder eyes)")
+    q.add_argument("--no-mouth", action="store_true",
+                   help="read the mouth with the face network, not the mouth network (faster, cruder lips)")
     q.add_argument("--no-mirror", action="store_true",
                    help="read each crop once, not also mirrored (faster; v2's head rotation error on the validation "
                         "renders 3.37 deg mean, 3.02 with the mirror)")
@@ -379,13 +381,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     _training_args(q, "runs/face_rig", steps=5000, batch=96)
     q.set_defaults(func=_train_rig)
 
-    q = fs.add_parser("train-eyes", help="train the eye network of the rig on renders (perfcap face render --size 288)")
-    q.add_argument("renders", nargs="+", help="training folders written by perfcap face render --size 288")
-    q.add_argument("--val", required=True, help="validation folder (picks the checkpoint and the floors)")
-    q.add_argument("--rig", default=str(DEFAULT_RIG), help="with --export: the rig model the eyes join")
-    q.add_argument("--init", help="fine-tune: start from this rig model's eye network (e.g. models/face/rig.pt)")
-    _training_args(q, "runs/face_eyes", steps=8000, batch=128, size=48)
-    q.set_defaults(func=_train_eyes)
+    for key, what, steps, size in (("eyes", "the eye network (a crop of each eye)", 8000, 48),
+                                   ("mouth", "the mouth network (a crop of the lips and jaw)", 6000, 64)):
+        q = fs.add_parser(f"train-{key}", help=f"train {what} of the rig on renders (perfcap face render --size 288)")
+        q.add_argument("renders", nargs="+", help="training folders written by perfcap face render --size 288")
+        q.add_argument("--val", required=True, help="validation folder (picks the checkpoint and the floors)")
+        q.add_argument("--rig", default=str(DEFAULT_RIG), help=f"with --export: the rig model the {key} network joins")
+        q.add_argument("--init", help=f"fine-tune: start from this rig model's {key} network (e.g. models/face/rig.pt)")
+        _training_args(q, f"runs/face_{key}", steps=steps, batch=128, size=size)
+        q.set_defaults(func=_train_part, part=key)
 
     q = fs.add_parser("evaluate-rig", help="rig accuracy: held-out renders, real video and photos vs MediaPipe")
     q.add_argument("--model", default=str(DEFAULT_RIG), help="rig model (default: the shipped models/face/rig.pt)")

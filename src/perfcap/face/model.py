@@ -125,10 +125,11 @@ class RigNet(nn.Module):
 
 
 @dataclass
-class EyeConfig:
-    """The eye network: one eye's crop (the subject's left eye, or the right one mirrored) to its controls."""
+class PartConfig:
+    """A part network (:mod:`perfcap.face.parts`): one crop of a part of the face to its controls (the
+    defaults: one eye's, the subject's left eye or the right one mirrored)."""
 
-    n_controls: int = 7  # perfcap.face.eyes.EYE_CONTROLS
+    n_controls: int = 7  # perfcap.face.parts.EYE_CONTROLS
     size: int = 48  # crop side in pixels
     widths: tuple[int, ...] = (32, 64, 128)
     stem: int = 16
@@ -139,11 +140,11 @@ class EyeConfig:
         return asdict(self)
 
 
-class EyeNet(nn.Module):
-    """Grayscale eye crop ``[B, 1, S, S]`` -> control logits ``[B, C]`` (sigmoid: weights 0..1). The face
-    network sees an eye about 11 px wide in its 96 px crop; this one sees it at about twice that."""
+class PartNet(nn.Module):
+    """Grayscale crop of a part ``[B, 1, S, S]`` -> control logits ``[B, C]`` (sigmoid: weights 0..1). The
+    face network sees an eye about 11 px wide in its 96 px crop; the eye network sees it at about twice that."""
 
-    def __init__(self, cfg: EyeConfig):
+    def __init__(self, cfg: PartConfig):
         super().__init__()
         self.cfg = cfg
         self.stem, self.body, cin = backbone(cfg.stem, cfg.widths, cfg.blocks)

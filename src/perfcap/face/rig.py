@@ -48,7 +48,7 @@ DEFAULT_RIG = REPO_ROOT / "models" / "face" / "rig.pt"
 # face score below which a frame is lost: real faces on franck's validation split all score >= 0.999, and a
 # frame of coloured noise reached 0.89
 MIN_SCORE = 0.9
-EYE_BATCH = 32  # frames whose eyes the eye network reads in one call
+PART_BATCH = 32  # frames whose eyes (mouths) a part network reads in one call
 INNER = np.arange(17, 68)  # landmarks that do not slide with the head's turn (the jaw contour does)
 
 
@@ -130,7 +130,7 @@ class RigTracker(Tracker):
     the landmark tracker's, and leaves that crop's weights and view rotation in :attr:`last`."""
 
     def __init__(self, model_path: str | os.PathLike = DEFAULT_RIG, threads: int = 1, min_score: float = MIN_SCORE,
-                 eyes: bool = True, mirror: bool = True, defer_eyes: bool = False):
+                 eyes: bool = True, mirror: bool = True, defer_parts: bool = False, mouth: bool = True):
         torch.set_num_threads(threads)
         self.model, self.pkg = load_rig(model_path)
         self.model_path = str(model_path)
@@ -143,15 +143,24 @@ class RigTracker(Tracker):
         # ``mirror``: weights and head rotation read from the crop and its mirror image (MirrorAverage)
         net = MirrorAverage(self.model, self.names) if mirror and self.names else self.model
         self.net = inference_net(net, torch.zeros(1, 1, self.size, self.size))
-        # a model file with an eye network: the eyes read from crops of their own (perfcap.face.eyes);
-        # ``eyes=False`` reads them from the face network. With ``defer_eyes`` :meth:`infer` leaves the eye
-        # network's input in ``eye_input`` for the caller to read with other frames' (see rig_video)
-        self.eyes, self.defer_eyes, self.eye_input = None, defer_eyes, None
-        if eyes and "eyes" in self.pkg and self.names:
-            from perfcap.face.eyes import EyeReader
+        # the part networks of the model file (perfcap.face.parts): the eyes and the mouth read from crops of
+        # their own; ``eyes=False`` / ``mouth=False`` read them from the face network. With ``defer_parts``
+        # :meth:`infer` leaves each part network's input in ``part_inputs`` for the caller to read with other
+        # frames' (see rig_video)
+        self.readers: dict[str, "PartReader"] = {}
+        self.defer_parts, self.part_inputs = defer_parts, {}
+        if self.names:
+            from perfcap.face.parts import PARTS, PartReader
 
-            self.eyes = EyeReader(self.pkg["eyes"], self.names, Path(model_path), EYE_BATCH)
+            for key, use in (("eyes", eyes), ("mouth", mouth)):
+                if use and key in self.pkg:
+                    self.readers[key] = PartReader(PARTS[key], self.pkg[key], self.names, Path(model_path), PART_BATCH)
         self.last: tuple[np.ndarray, np.ndarray, Crop] | None = None
+
+    @property
+    def eyes(self):
+        """The eye network's reader, or None (the face network reads the eyes)."""
+        return self.readers.get("eyes")
 
     def infer(self, rgb: np.ndarray, crop: Crop) -> tuple[np.ndarray, float]:
         m = crop_matrix(crop, self.size)
@@ -161,10 +170,11 @@ class RigTracker(Tracker):
         q = from_crop((p[0].numpy() + 1) * (0.5 * (self.size - 1)), m)
         w = torch.sigmoid(wl[0]).numpy()
         w = w if self.floor is None else dead_zone(w, self.floor)
-        if self.eyes is not None and self.defer_eyes:
-            self.eye_input = self.eyes.inputs(rgb, q)
-        elif self.eyes is not None:
-            w[self.eyes.index] = self.eyes.read(rgb, q)
+        for key, r in self.readers.items():
+            if self.defer_parts:
+                self.part_inputs[key] = r.inputs(rgb, q)
+            else:
+                w[r.index] = r.read(rgb, q)
         self.last = (w, rot[0].numpy(), crop)
         return q, 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
 
@@ -219,12 +229,12 @@ def model_landmarks(weights: np.ndarray) -> np.ndarray:
 def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, method: str = "cnn",
               smooth: float = 1.0, camera: Camera | None = None, start: int = 0, stop: int | None = None,
               threads: int = 1, landmarks=None, progress: bool = False, min_score: float = MIN_SCORE,
-              eyes: bool = True, mirror: bool = True) -> RigResult:
+              eyes: bool = True, mirror: bool = True, mouth: bool = True) -> RigResult:
     """Rig controls for frames ``start .. stop-1`` of ``video`` (see the module docstring).
 
     ``landmarks``: for ``method="fit"``, a :class:`perfcap.face.labels.Labels` of the video (e.g. from
-    ``perfcap face track``) to fit instead of the rig network's own landmarks. ``eyes``: read the eyes
-    with the model file's eye network, if it has one (the fit never uses it: it sees only landmarks).
+    ``perfcap face track``) to fit instead of the rig network's own landmarks. ``eyes``, ``mouth``: read
+    them with the model file's part networks, if it has them (the fit never uses them: it sees only landmarks).
     ``mirror``: read the weights and head rotation from each crop and its mirror image (:class:`MirrorAverage`)."""
     if method not in ("cnn", "fit"):
         raise PerfcapError(f"unknown rig method {method!r} (cnn, fit)")
@@ -236,7 +246,7 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     # the fit sees only landmarks, which are the plain crop's: it needs neither the eyes nor the mirror reading
     cnn = method == "cnn"
     tr = RigTracker(model, threads=threads, min_score=min_score, eyes=eyes and cnn, mirror=mirror and cnn,
-                    defer_eyes=True)
+                    defer_parts=True, mouth=mouth and cnn)
     names = tr.names or _basis().names
     cap = max(16, (stop or info.n_frames or 0) - start)
     idx, score, found = np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, bool)
@@ -249,18 +259,20 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
     given = method == "fit" and landmarks is not None
     frames = ((i, None, 0.0, None) for i, _ in iter_frames(video, start, stop)) if given \
         else tr.track_frames(iter_frames(video, start, stop))
-    # found rows waiting for the eye network (read EYE_BATCH frames at a time) and then their head pose,
-    # whose translation fit uses the eyelid landmarks of the weights
+    # found rows waiting for the part networks (read PART_BATCH frames at a time) and then their head pose,
+    # whose translation fit uses the eyelid and lip landmarks of the weights
     pending: list[tuple[int, np.ndarray, Crop]] = []
-    eye_x: list[np.ndarray] = []
+    part_x: dict[str, list[np.ndarray]] = {key: [] for key in tr.readers}
 
     def settle() -> None:
-        if tr.eyes is not None and pending:
-            w_all[np.ix_([k for k, _, _ in pending], tr.eyes.index)] = tr.eyes.read_inputs(np.stack(eye_x))
+        rows = [k for k, _, _ in pending]
+        for key, r in tr.readers.items():
+            if rows:
+                w_all[np.ix_(rows, r.index)] = r.read_inputs(np.stack(part_x[key]))
+            part_x[key].clear()
         for k, rot6, crop in pending:
             pose[k] = head_pose((w_all[k], rot6, crop), pts[k], cam)
         pending.clear()
-        eye_x.clear()
 
     for i, p, sc, _ in frames:
         if n == len(idx):
@@ -269,9 +281,9 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
         if p is not None and tr.last is not None:
             found[n], pts[n], w_all[n] = True, p, tr.last[0]
             pending.append((n, tr.last[1], tr.last[2]))
-            if tr.eyes is not None:
-                eye_x.append(tr.eye_input)
-            if len(pending) == EYE_BATCH:
+            for key in tr.readers:
+                part_x[key].append(tr.part_inputs[key])
+            if len(pending) == PART_BATCH:
                 settle()
         n += 1
         if bar is not None:
