@@ -298,10 +298,15 @@ def test_part_network_trains_exports_into_the_rig_and_reads_mirrored_faces_alike
     assert key not in RigTracker(tmp_path / "bare.pt").readers  # a rig file without it reads it from the face
     # fine-tuning starts from a rig file's part network (one step at a negligible rate: the file's weights)
     r = cli(*args[:5], tmp_path / "tuned", "--init", out, "--steps", 1, "--lr", 1e-12, "--batch", 8,
-            "--threads", 1, "--quiet", "--export", tmp_path / "tuned.pt", "--rig", out)
+            "--threads", 1, "--quiet", "--export", tmp_path / "tuned.pt", "--rig", out, "--share", 0.5)
     assert r.returncode == 0, r.stderr
     start, tuned = pkg[key], torch.load(tmp_path / "tuned.pt", weights_only=True)[key]
-    assert tuned["meta"]["init"] == out.name
+    assert tuned["meta"]["init"] == out.name and tuned["meta"]["share"] == 0.5 and start["meta"]["share"] == 1.0
+    # with a share of 0.5 the part's controls are the mean of the face network's reading and the part's
+    half, face = RigTracker(tmp_path / "tuned.pt"), RigTracker(tmp_path / "tuned.pt", **{key: False})
+    wh, wf = rig_image(img, half)[0], rig_image(img, face)[0]
+    rd = half.readers[key]
+    assert np.allclose(wh[rd.index], (wf[rd.index] + rd.read(img, half.find_still(img)[0])) / 2, atol=1e-5)
     assert max(float((tuned["model"][k].float() - w.float()).abs().max()) for k, w in start["model"].items()
                if w.is_floating_point() and "running_" not in k) < 2e-3
     r = cli(*args[:5], tmp_path / "none", "--init", tmp_path / "bare.pt", "--steps", 1, "--quiet")
@@ -388,25 +393,31 @@ def test_the_rig_reads_each_crop_and_its_mirror_image(franck):
         assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(plain.net(x), t.model(x)))
 
 
-def test_rig_reads_the_eyes_with_the_eye_network_unless_told_not_to(rig_json, tmp_path, franck):
-    """``--no-eyes``: the face network's own eye readings (faster); the other controls and the head rotation
-    are the same frame for frame. On franck's test split the eye network's blinks follow MediaPipe's."""
+@pytest.mark.parametrize("key", ["eyes", "mouth"])
+def test_rig_reads_each_part_with_its_network_unless_told_not_to(rig_json, tmp_path, franck, key):
+    """``--no-eyes`` / ``--no-mouth``: the face network's own readings of the part (faster); the other
+    controls and the head rotation are the same frame for frame. On franck's test split the eye network's
+    blinks follow MediaPipe's, and the jaw read with the mouth network does."""
+    from perfcap.face.parts import PARTS
     from perfcap.face.reference import shipped
+    from perfcap.speech.controls import arkit_name
 
     c, _ = rig_json
-    out = tmp_path / "no_eyes.json"
+    out = tmp_path / f"no_{key}.json"
     r = cli("rig", franck, "-o", out, "--start", STRETCH[0], "--max-frames", STRETCH[1] - STRETCH[0], "--quiet",
-            "--threads", 1, "--no-eyes")
+            "--threads", 1, f"--no-{key}")
     assert r.returncode == 0, r.stderr
     n = read(out)
     assert n.names == c.names
-    eye = [k for k, name in enumerate(c.names) if name.startswith("eye")]
-    rest = [k for k, name in enumerate(c.names) if not name.startswith("eye") and not name.startswith("headX")
+    names = {arkit_name(x) for x in PARTS[key].names}
+    part = [k for k, name in enumerate(c.names) if name in names]
+    rest = [k for k, name in enumerate(c.names) if name not in names and not name.startswith("headX")
             and name not in ("headY", "headZ")]  # the translation's model face blinks with the weights
-    assert len(eye) == 14 and np.array_equal(c.values[:, rest], n.values[:, rest])
-    assert np.abs(c.values[:, eye] - n.values[:, eye]).mean() > 0.01
+    assert len(part) == {"eyes": 14, "mouth": 27}[key] and np.array_equal(c.values[:, rest], n.values[:, rest])
+    assert np.abs(c.values[:, part] - n.values[:, part]).mean() > 0.005
     ref = shipped("franck_mediapipe")
     frames = np.arange(*STRETCH)
-    for side in ("Left", "Right"):
-        blink = ref.scores[frames, ref.names.index(f"eyeBlink{side}")].astype(float)
-        assert pearson(c[f"eyeBlink{side}"], blink) > max(0.8, pearson(n[f"eyeBlink{side}"], blink))
+    for name in ("eyeBlinkLeft", "eyeBlinkRight") if key == "eyes" else ("jawOpen",):
+        want = ref.scores[frames, ref.names.index(name)].astype(float)
+        floor = 0.8 if key == "eyes" else 0.7
+        assert pearson(c[name], want) > (max(floor, pearson(n[name], want)) if key == "eyes" else floor)

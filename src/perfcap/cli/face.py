@@ -234,7 +234,7 @@ def _train_part(a: argparse.Namespace) -> int:
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
-        attach_part(part, a.rig, src, a.export, a.val)
+        attach_part(part, a.rig, src, a.export, a.val, share=a.share)
         print(f"exported {a.rig} with the {part.key} network of {src} -> {a.export}")
     print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
     return 0
@@ -388,6 +388,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--val", required=True, help="validation folder (picks the checkpoint and the floors)")
         q.add_argument("--rig", default=str(DEFAULT_RIG), help=f"with --export: the rig model the {key} network joins")
         q.add_argument("--init", help=f"fine-tune: start from this rig model's {key} network (e.g. models/face/rig.pt)")
+        q.add_argument("--share", type=float, default=1.0,
+                       help=f"with --export: the {key} network's weight in its controls, the face network's reading "
+                            "the rest (default 1: it replaces the face network's reading)")
         _training_args(q, f"runs/face_{key}", steps=steps, batch=128, size=size)
         q.set_defaults(func=_train_part, part=key)
 

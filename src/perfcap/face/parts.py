@@ -286,14 +286,18 @@ def part_of(part: Part, rig: str | os.PathLike) -> PartNet:
 
 
 def attach_part(part: Part, rig: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike,
-                val_dir: str | os.PathLike, half: bool = True) -> Path:
+                val_dir: str | os.PathLike, half: bool = True, share: float = 1.0) -> Path:
     """A rig model file ``out``: ``rig`` with the part network of ``ckpt`` (fp16 when ``half``) and its
-    per-control floors, measured on the validation renders ``val_dir`` as shipped."""
+    per-control floors, measured on the validation renders ``val_dir`` as shipped. ``share``: the part
+    network's weight in the part's controls, the face network's reading the rest (1: the part network's
+    reading replaces the face network's; choose it on validation renders, the user path)."""
+    if not 0.0 < share <= 1.0:
+        raise PerfcapError(f"a part network's share must be in (0, 1], not {share}")
     pkg = load_checkpoint(rig, "a perfcap face rig model")
     st = load_checkpoint(ckpt, part.what + " training checkpoint")
     doc = {"format": f"perfcap-face-{part.key}", "model": shipped_weights(st["model"], half),
            "model_config": st["model_config"], "step": st["step"], "train_time_s": st.get("time_s"),
-           "history": st["history"], "meta": {**st["meta"], "controls": part.names}}
+           "history": st["history"], "meta": {**st["meta"], "controls": part.names, "share": float(share)}}
     model = load_part(part, doc, Path(ckpt))
     va = load_renders([val_dir])
     w, t = read_renders(part, model, va), truth(part, va)
@@ -329,6 +333,7 @@ class PartReader:
         self.index = [names.index(n) for n in part.names]
         dz = meta.get("dead_zone")
         self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == len(part.names) else None
+        self.share = float(meta.get("share", 1.0))
         bf16 = cpu_has_fast_bf16() if bf16 is None else bf16
         n = len(part.sides) * (2 if part.flip else 1)
         self.net = inference_net(model, torch.zeros(n * batch, 1, self.size, self.size), bf16)
@@ -345,6 +350,11 @@ class PartReader:
             y = self.net(torch.from_numpy(v).reshape(-1, 1, self.size, self.size))
         w = combine(self.part, y.float().numpy(), len(x))
         return w if self.floor is None else dead_zone(w, self.floor)
+
+    def blend(self, face: np.ndarray, part: np.ndarray) -> np.ndarray:
+        """The part's controls ``[..., C]`` from the face network's reading ``face`` and this network's
+        ``part``: their mix by :attr:`share` (1: ``part``)."""
+        return part if self.share == 1.0 else ((1 - self.share) * face + self.share * part).astype(np.float32)
 
     def read(self, rgb: np.ndarray, points: np.ndarray) -> np.ndarray:
         """``[C]`` weights (:attr:`Part.names` order) of the part of ``rgb`` whose landmarks are

@@ -174,7 +174,7 @@ class RigTracker(Tracker):
             if self.defer_parts:
                 self.part_inputs[key] = r.inputs(rgb, q)
             else:
-                w[r.index] = r.read(rgb, q)
+                w[r.index] = r.blend(w[r.index], r.read(rgb, q))
         self.last = (w, rot[0].numpy(), crop)
         return q, 1.0 / (1.0 + float(np.exp(-float(logit[0]))))
 
@@ -268,7 +268,8 @@ def rig_video(video: str | os.PathLike, model: str | os.PathLike = DEFAULT_RIG, 
         rows = [k for k, _, _ in pending]
         for key, r in tr.readers.items():
             if rows:
-                w_all[np.ix_(rows, r.index)] = r.read_inputs(np.stack(part_x[key]))
+                cells = np.ix_(rows, r.index)
+                w_all[cells] = r.blend(w_all[cells], r.read_inputs(np.stack(part_x[key])))
             part_x[key].clear()
         for k, rot6, crop in pending:
             pose[k] = head_pose((w_all[k], rot6, crop), pts[k], cam)
