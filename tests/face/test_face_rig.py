@@ -182,10 +182,10 @@ def test_train_rig_trains_resumes_and_exports(tmp_path):
     assert all(v.dtype == torch.float16 for v in stored if v.is_floating_point())  # shipped in half precision
 
 
-def test_train_rig_fine_tunes_the_shipped_model_and_keeps_its_eyes(tmp_path):
+def test_train_rig_fine_tunes_the_shipped_model_and_keeps_its_part_networks(tmp_path):
     """``--init``: the face network starts from the shipped weights (a step at a negligible rate leaves them
     as they were, to fp16 rounding; batch norm's running statistics move with the batch, not the rate), and
-    the shipped eye network joins the export unchanged."""
+    the shipped eye and mouth networks join the export unchanged."""
     tr, run, out = tmp_path / "tr", tmp_path / "run", tmp_path / "rig.pt"
     assert cli("render", "--n", 8, "--seed", 1, "-o", tr, "--quiet").returncode == 0
     r = cli("train-rig", tr, "--val", tr, "-o", run, "--init", DEFAULT_RIG, "--steps", 1, "--batch", 8,
@@ -195,7 +195,9 @@ def test_train_rig_fine_tunes_the_shipped_model_and_keeps_its_eyes(tmp_path):
     assert new["meta"]["init"] == DEFAULT_RIG.name and new["model_config"] == old["model_config"]
     assert max(float((new["model"][k].float() - v.float()).abs().max()) for k, v in old["model"].items()
                if v.is_floating_point() and "running_" not in k) < 2e-3
-    assert all(torch.equal(new["eyes"]["model"][k], v) for k, v in old["eyes"]["model"].items())
+    for key in ("eyes", "mouth"):
+        assert new[key]["meta"] == old[key]["meta"]
+        assert all(torch.equal(new[key]["model"][k], v) for k, v in old[key]["model"].items())
     bad = cli("train-rig", tr, "--val", tr, "-o", tmp_path / "run2", "--init", tmp_path / "none.pt", "--quiet")
     assert bad.returncode != 0 and "none.pt" in bad.stderr and "Traceback" not in bad.stderr
 

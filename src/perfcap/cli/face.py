@@ -213,7 +213,7 @@ def _train_rig(a: argparse.Namespace) -> int:
     best = Path(a.output) / "best.pt"
     src = best if best.exists() else Path(a.output) / "ckpt.pt"
     if a.export:
-        export_rig(src, a.export, val_dir=a.val, eyes_from=a.init)
+        export_rig(src, a.export, val_dir=a.val, parts_from=a.init)
         print(f"exported {src} -> {a.export}")
     print(f"trained {s['steps']} steps in {s['train_time_s']:.0f}s; checkpoints in {a.output}")
     return 0
@@ -377,7 +377,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="that video's landmarks (default: the shipped franck labels)")
     q.add_argument("--real-frac", type=float, default=0.2, help="share of each batch from --real-video")
     q.add_argument("--init", help="fine-tune: start from this rig model's face network (e.g. models/face/rig.pt); "
-                                  "its eye network joins --export unchanged")
+                                  "its eye and mouth networks join --export unchanged")
     _training_args(q, "runs/face_rig", steps=5000, batch=96)
     q.set_defaults(func=_train_rig)
 

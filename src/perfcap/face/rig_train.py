@@ -369,24 +369,27 @@ def floors(w: np.ndarray, t: np.ndarray) -> np.ndarray:
     return DEAD_ZONES[err.argmin(0)].astype(np.float32)
 
 
+PART_KEYS = ("eyes", "mouth")  # a rig file's part networks (perfcap.face.parts.PARTS)
+
+
 def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True,
-               val_dir: str | os.PathLike | None = None, eyes_from: str | os.PathLike | None = None) -> Path:
+               val_dir: str | os.PathLike | None = None, parts_from: str | os.PathLike | None = None) -> Path:
     """The shipped form of a checkpoint: weights (fp16 when ``half``), config, control names, history, and
     the per-control floors (:func:`calibrate`) measured on the validation renders ``val_dir``; with
-    ``eyes_from`` (a rig model file with an eye network, e.g. the one a fine-tune started from) its eye
-    network and floors join the file unchanged."""
-    eyes = None
-    if eyes_from is not None:
-        eyes = load_checkpoint(eyes_from, "a perfcap face rig model").get("eyes")
+    ``parts_from`` (a rig model file with part networks, e.g. the one a fine-tune started from) its eye and
+    mouth networks and their floors join the file unchanged."""
+    parts = {}
+    if parts_from is not None:
+        src = load_checkpoint(parts_from, "a perfcap face rig model")
+        parts = {k: src[k] for k in PART_KEYS if k in src}
     export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
-    if val_dir is None and eyes is None:
+    if val_dir is None and not parts:
         return Path(out)
     model, pkg = load_rig(out)  # calibrated as shipped: with the fp16 weights
     if val_dir is not None:
         pkg["meta"]["dead_zone"] = calibrate(model, load_renders([val_dir])).tolist()
         pkg["meta"]["dead_zone_from"] = str(val_dir)
-    if eyes is not None:
-        pkg["eyes"] = eyes
+    pkg.update(parts)
     with atomic_path(out) as tmp:
         torch.save(plain(pkg), tmp)
     return Path(out)
