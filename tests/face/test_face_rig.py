@@ -111,7 +111,7 @@ def test_rig_on_held_out_renders(tmp_path):
     rep = evaluate_renders(DEFAULT_RIG, d)
     assert rep["found"] >= 22
     assert rep["weights_mae"] < 0.08 and rep["rotation_deg_median"] < 6
-    assert rep["oracle_crop"]["weights_mae"] < 0.08
+    assert rep["oracle_crop"]["weights_mae"] < 0.08 and rep["oracle_crop"]["weights_mae_with_parts"] < 0.08
 
 
 def test_smile_tells_the_photo_pairs_apart():

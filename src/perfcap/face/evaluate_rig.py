@@ -167,6 +167,30 @@ def _fit_still(rgb: np.ndarray, tr) -> tuple[np.ndarray, np.ndarray, bool]:
     return np.nan_to_num(fr.weights[0]), np.nan_to_num(fr.pose[0]), bool(fr.found[0])
 
 
+def oracle_weights(tr, r, n: int) -> np.ndarray:
+    """``[n, C]`` weights of the first ``n`` renders ``r`` from crops of their true landmarks: the plain face
+    network's (no mirror reading, floors applied), each part network of ``tr`` read on the true landmarks
+    and mixed in as at run time."""
+    import torch
+
+    from perfcap.face.rig_train import dead_zone, rig_sample
+
+    rng = np.random.default_rng(0)
+    out = []
+    for i0 in range(0, n, 64):
+        ids = range(i0, min(n, i0 + 64))
+        x = np.stack([rig_sample(r, i, tr.size, None, rng)[0] for i in ids])
+        with torch.inference_mode():
+            wl = tr.model(torch.from_numpy(x)[:, None])[2]
+        w = torch.sigmoid(wl.float()).numpy()
+        w = w if tr.floor is None else dead_zone(w, tr.floor)
+        for rd in tr.readers.values():
+            xp = np.stack([rd.inputs(r.images[i], r.landmarks[i]) for i in ids])
+            w[:, rd.index] = rd.blend(w[:, rd.index], rd.read_inputs(xp))
+        out.append(w)
+    return np.concatenate(out)
+
+
 def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = None) -> dict:
     """Held-out renders: per-control MAE and head rotation error (deg), each render read as a still image
     (the user path); the same with crops from the true landmarks as the labelled extra."""
@@ -187,6 +211,7 @@ def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = N
         rot.append(float(rotation_error_deg(pose[:3], r.pose[i, :3])))
     err_a, rot_a, f = np.array(err), np.array(rot), np.array(found)
     oracle = validate(tr.model, r.head(n), floor=tr.floor)
+    oracle["weights_mae_with_parts"] = float(np.abs(oracle_weights(tr, r, n) - r.weights[:n]).mean())
     return {"renders": n, "found": int(f.sum()), "weights_mae": float(err_a[f].mean()) if f.any() else float("nan"),
             "per_control_mae": dict(zip(r.names, err_a[f].mean(0).tolist())) if f.any() else {},
             "rotation_deg": float(rot_a[f].mean()) if f.any() else float("nan"),
@@ -232,8 +257,9 @@ def format_report(rep: dict) -> str:
         lines += [f"held-out renders ({r['renders']}, read as still images): found {r['found']}, weights MAE "
                   f"{r['weights_mae']:.4f} (bar <= 0.05), head rotation {r['rotation_deg']:.2f} deg mean, "
                   f"{r['rotation_deg_median']:.2f} median (bar <= 3)",
-                  f"  oracle crop (true landmarks): weights MAE {o['weights_mae']:.4f}, rotation "
-                  f"{o['rotation_deg']:.2f} deg", ""]
+                  f"  oracle crop (true landmarks, the plain network): weights MAE {o['weights_mae']:.4f} the face "
+                  f"network alone, {o.get('weights_mae_with_parts', float('nan')):.4f} with the part networks; "
+                  f"rotation {o['rotation_deg']:.2f} deg", ""]
     lines.append("real video against MediaPipe's blendshapes (Pearson r over frames both found)")
     lines.append(f"{'video / method':44s} {'found':>11s} {'jawOpen':>8s} {'blinkL':>7s} {'blinkR':>7s} {'smile':>6s} "
                  f"{'mean r':>7s} {'blink F1 L/R':>13s}")
