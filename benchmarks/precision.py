@@ -72,11 +72,16 @@ def rig(bf16: bool):
     return face_net(DEFAULT_RIG, load_rig, 1, bf16, mirrored)
 
 
-def eyes(bf16: bool):
-    from perfcap.face.parts import EYES, part_of
-    from perfcap.face.rig import DEFAULT_RIG, PART_BATCH
+def part(key: str):
+    """The part network ``key`` of the shipped rig at the batch ``rig_video`` reads it (32 frames' crops)."""
+    def make(bf16: bool):
+        from perfcap.face.parts import PARTS, part_of
+        from perfcap.face.rig import DEFAULT_RIG, PART_BATCH
 
-    return face_net(DEFAULT_RIG, lambda p: (part_of(EYES, p), {}), 2 * PART_BATCH, bf16)
+        p = PARTS[key]
+        n = len(p.sides) * (2 if p.flip else 1)
+        return face_net(DEFAULT_RIG, lambda f: (part_of(p, f), {}), n * PART_BATCH, bf16)
+    return make
 
 
 def speech(bf16: bool):
@@ -91,7 +96,8 @@ def speech(bf16: bool):
 
 
 STAGES = {"body solve network (4,096 frames)": body, "face tracker (1 crop)": tracker,
-          "face rig, mirrored (1 crop, 2 reads)": rig, "eyes (32 frames, 64 crops)": eyes,
+          "face rig, mirrored (1 crop, 2 reads)": rig, "eyes (32 frames, 64 crops)": part("eyes"),
+          "mouth (32 frames, 64 crops: each with its mirror)": part("mouth"),
           "speech U-Net (60 s window)": speech}
 
 
