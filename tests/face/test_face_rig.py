@@ -311,6 +311,9 @@ def test_part_network_trains_exports_into_the_rig_and_reads_mirrored_faces_alike
     assert np.allclose(wh[rd.index], (wf[rd.index] + rd.read(img, half.find_still(img)[0])) / 2, atol=1e-5)
     assert max(float((tuned["model"][k].float() - w.float()).abs().max()) for k, w in start["model"].items()
                if w.is_floating_point() and "running_" not in k) < 2e-3
+    r = cli(*args[:5], tmp_path / "bad", "--export", tmp_path / "bad.pt", "--share", 1.5, "--quiet")
+    assert r.returncode != 0 and "share" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "bad").exists()  # refused before any training
     r = cli(*args[:5], tmp_path / "none", "--init", tmp_path / "bare.pt", "--steps", 1, "--quiet")
     assert r.returncode != 0 and f"no {key} network" in r.stderr and "Traceback" not in r.stderr
     w, _, ok = rig_image(img, t)

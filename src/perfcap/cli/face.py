@@ -220,12 +220,13 @@ def _train_rig(a: argparse.Namespace) -> int:
 
 
 def _train_part(a: argparse.Namespace) -> int:
-    from perfcap.face.parts import PARTS, PartTrainConfig, attach_part, part_config, train_part
+    from perfcap.face.parts import PARTS, PartTrainConfig, attach_part, check_share, part_config, train_part
 
     part = PARTS[a.part]
     if a.export:
         check_suffix(a.export, (".pt",))
         require_file(a.rig)
+        check_share(a.share)
     cfg = PartTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, bf16=use_bf16(a.fp32), seed=a.seed,
                           threads=a.threads, eval_every=a.eval_every, model=part_config(part, a.size))
     if a.init:

@@ -86,7 +86,7 @@ class Part:
 
     key: str  # the rig model file's entry and the CLI's name
     sides: tuple[str, ...]
-    controls: dict
+    controls: dict[str, tuple[str, ...]]
     crop: Callable[[np.ndarray, str], Crop]
     size: int  # default crop side, px
     aug: AugmentConfig
@@ -118,6 +118,8 @@ MOUTH_CONTROLS = ("jawForward", "jawLeft", "jawOpen", "jawRight", "mouthClose", 
 EYES = Part("eyes", ("L", "R"), {s: tuple(f"{c}_{s}" for c in EYE_CONTROLS) for s in "LR"}, eye_crop, 48,
             AugmentConfig(shift=0.1, scale=0.15, roll_deg=8.0, p_lowres=0.4, p_occlude=0.1, occlude=(0.15, 0.4)),
             mirror_side="R")
+# the mouth crop is placed from the nose and the eye corners, which the face network finds more surely than a
+# blinking eye's corners: half the eyes' jitter
 MOUTH = Part("mouth", ("",), {"": MOUTH_CONTROLS}, mouth_crop, 64,
              AugmentConfig(shift=0.06, scale=0.1, roll_deg=8.0, p_lowres=0.4, p_occlude=0.1, occlude=(0.15, 0.4)),
              flip=0.5)
@@ -285,14 +287,19 @@ def part_of(part: Part, rig: str | os.PathLike) -> PartNet:
     return load_part(part, pkg[part.key], p)
 
 
+def check_share(share: float) -> None:
+    """Refuse a part network's share outside (0, 1]."""
+    if not 0.0 < share <= 1.0:
+        raise PerfcapError(f"a part network's share must be in (0, 1], not {share}")
+
+
 def attach_part(part: Part, rig: str | os.PathLike, ckpt: str | os.PathLike, out: str | os.PathLike,
                 val_dir: str | os.PathLike, half: bool = True, share: float = 1.0) -> Path:
     """A rig model file ``out``: ``rig`` with the part network of ``ckpt`` (fp16 when ``half``) and its
     per-control floors, measured on the validation renders ``val_dir`` as shipped. ``share``: the part
     network's weight in the part's controls, the face network's reading the rest (1: the part network's
     reading replaces the face network's; choose it on validation renders, the user path)."""
-    if not 0.0 < share <= 1.0:
-        raise PerfcapError(f"a part network's share must be in (0, 1], not {share}")
+    check_share(share)
     pkg = load_checkpoint(rig, "a perfcap face rig model")
     st = load_checkpoint(ckpt, part.what + " training checkpoint")
     doc = {"format": f"perfcap-face-{part.key}", "model": shipped_weights(st["model"], half),
