@@ -79,8 +79,7 @@ def part(key: str):
         from perfcap.face.rig import DEFAULT_RIG, PART_BATCH
 
         p = PARTS[key]
-        n = len(p.sides) * (2 if p.flip else 1)
-        return face_net(DEFAULT_RIG, lambda f: (part_of(p, f), {}), n * PART_BATCH, bf16)
+        return face_net(DEFAULT_RIG, lambda f: (part_of(p, f), {}), p.views * PART_BATCH, bf16)
     return make
 
 

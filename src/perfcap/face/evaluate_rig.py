@@ -167,28 +167,20 @@ def _fit_still(rgb: np.ndarray, tr) -> tuple[np.ndarray, np.ndarray, bool]:
     return np.nan_to_num(fr.weights[0]), np.nan_to_num(fr.pose[0]), bool(fr.found[0])
 
 
-def oracle_weights(tr, r, n: int) -> np.ndarray:
-    """``[n, C]`` weights of the first ``n`` renders ``r`` from crops of their true landmarks: the plain face
-    network's (no mirror reading, floors applied), each part network of ``tr`` read on the true landmarks
-    and mixed in as at run time."""
-    import torch
+def oracle_weights(tr, r) -> np.ndarray:
+    """``[N, C]`` weights of renders ``r`` from crops of their true landmarks: the plain face network's (no
+    mirror reading, floors applied), each part network of ``tr`` read on the true landmarks and mixed in as
+    at run time."""
+    from perfcap.face.rig_train import dead_zone, true_crop_weights
 
-    from perfcap.face.rig_train import dead_zone, rig_sample
-
-    rng = np.random.default_rng(0)
-    out = []
-    for i0 in range(0, n, 64):
-        ids = range(i0, min(n, i0 + 64))
-        x = np.stack([rig_sample(r, i, tr.size, None, rng)[0] for i in ids])
-        with torch.inference_mode():
-            wl = tr.model(torch.from_numpy(x)[:, None])[2]
-        w = torch.sigmoid(wl.float()).numpy()
-        w = w if tr.floor is None else dead_zone(w, tr.floor)
-        for rd in tr.readers.values():
-            xp = np.stack([rd.inputs(r.images[i], r.landmarks[i]) for i in ids])
-            w[:, rd.index] = rd.blend(w[:, rd.index], rd.read_inputs(xp))
-        out.append(w)
-    return np.concatenate(out)
+    w = true_crop_weights(tr.model, r)
+    w = w if tr.floor is None else dead_zone(w, tr.floor)
+    for rd in tr.readers.values():
+        for i0 in range(0, len(r), 64):
+            ids = range(i0, min(len(r), i0 + 64))
+            x = np.stack([rd.inputs(r.images[i], r.landmarks[i]) for i in ids])
+            w[i0:i0 + len(ids), rd.index] = rd.blend(w[i0:i0 + len(ids), rd.index], rd.read_inputs(x))
+    return w
 
 
 def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = None) -> dict:
@@ -211,7 +203,7 @@ def evaluate_renders(model, render_dir: str | os.PathLike, limit: int | None = N
         rot.append(float(rotation_error_deg(pose[:3], r.pose[i, :3])))
     err_a, rot_a, f = np.array(err), np.array(rot), np.array(found)
     oracle = validate(tr.model, r.head(n), floor=tr.floor)
-    oracle["weights_mae_with_parts"] = float(np.abs(oracle_weights(tr, r, n) - r.weights[:n]).mean())
+    oracle["weights_mae_with_parts"] = float(np.abs(oracle_weights(tr, r.head(n)) - r.weights[:n]).mean())
     return {"renders": n, "found": int(f.sum()), "weights_mae": float(err_a[f].mean()) if f.any() else float("nan"),
             "per_control_mae": dict(zip(r.names, err_a[f].mean(0).tolist())) if f.any() else {},
             "rotation_deg": float(rot_a[f].mean()) if f.any() else float("nan"),

@@ -23,6 +23,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -36,7 +37,7 @@ from perfcap.errors import PerfcapError
 from perfcap.face.augment import AugmentConfig, jitter_crop, normalize, photometric, to_gray
 from perfcap.face.crop import Crop, crop_matrix, warp
 from perfcap.face.model import PartConfig, PartNet
-from perfcap.face.rig_train import Renders, dead_zone, floors, load_renders, mirror_name, render_sets
+from perfcap.face.rig_train import Renders, dead_zone, floors, load_renders, mirror_controls, render_sets
 from perfcap.face.train import (Schedule, _lr, begin_training, descend, finish_training, net_from, network_from,
                                progress_bar, save_checkpoint, shipped_weights)
 from perfcap.modelfile import inference_net, load_checkpoint, plain
@@ -93,7 +94,7 @@ class Part:
     mirror_side: str | None = None
     flip: float = 0.0
 
-    @property
+    @cached_property
     def names(self) -> list[str]:
         """Every control the part reads, sides in :attr:`sides` order."""
         return [n for s in self.sides for n in self.controls[s]]
@@ -103,10 +104,20 @@ class Part:
         return f"a perfcap {self.key} network"
 
     @property
+    def per_crop(self) -> int:
+        """Controls one crop reads (the network's outputs)."""
+        return len(self.controls[self.sides[0]])
+
+    @property
+    def views(self) -> int:
+        """Crops a reading of one face runs through the network: each side, and its mirror for :attr:`flip`."""
+        return len(self.sides) * (2 if self.flip else 1)
+
+    @cached_property
     def flip_map(self) -> np.ndarray:
-        """``[C]``: control ``k`` of one crop's mirror image is its control ``map[k]``."""
-        c = list(self.controls[self.sides[0]])
-        return np.array([c.index(mirror_name(n)) for n in c])
+        """``[C]``: control ``k`` of one crop's mirror image is its control ``map[k]`` (a part read with
+        :attr:`flip`: its crop holds both sides' controls)."""
+        return mirror_controls(list(self.controls[self.sides[0]]))
 
 
 MOUTH_CONTROLS = ("jawForward", "jawLeft", "jawOpen", "jawRight", "mouthClose", "mouthDimple_L", "mouthDimple_R",
@@ -194,9 +205,11 @@ def truth(part: Part, r: Renders) -> np.ndarray:
 
 
 def validate(part: Part, model: PartNet, r: Renders) -> dict:
-    """MAE over the part's controls and per control on renders ``r`` (true-landmark crops, no floors)."""
+    """MAE over the part's controls and per control on renders ``r`` (true-landmark crops, no floors); the
+    network is left in the mode it came in."""
+    was = model.training
     err = np.abs(read_renders(part, model, r) - truth(part, r)).mean(0)
-    model.train()
+    model.train(was)
     return {"mae": float(err.mean()), "per_control": {n: round(float(e), 4) for n, e in zip(part.names, err)}}
 
 
@@ -210,7 +223,7 @@ class PartTrainConfig(Schedule):
 
 def part_config(part: Part, size: int | None = None) -> PartConfig:
     """The network config of a part: its controls a crop, at ``size`` px (default :attr:`Part.size`)."""
-    return PartConfig(n_controls=len(part.controls[part.sides[0]]), size=size or part.size)
+    return PartConfig(n_controls=part.per_crop, size=size or part.size)
 
 
 def train_part(part: Part, train_dirs: list, val_dir: str | os.PathLike, out_dir: str | os.PathLike,
@@ -226,8 +239,8 @@ def train_part(part: Part, train_dirs: list, val_dir: str | os.PathLike, out_dir
     out.mkdir(parents=True, exist_ok=True)
     tr, va = render_sets(train_dirs, val_dir)
     cols = _columns(part, tr.names)
-    if cfg.model.n_controls != len(cols[part.sides[0]]):
-        raise PerfcapError(f"{part.what} reads {len(cols[part.sides[0]])} controls a crop, not {cfg.model.n_controls}")
+    if cfg.model.n_controls != part.per_crop:
+        raise PerfcapError(f"{part.what} reads {part.per_crop} controls a crop, not {cfg.model.n_controls}")
     model = network_from(PartNet, cfg, part_of(part, init) if init is not None else None)
     ck = out / "ckpt.pt"
     opt, rng, step, best, history, t_spent = begin_training(model, cfg, ck, resume, part.what + " training checkpoint")
@@ -272,9 +285,8 @@ def train_part(part: Part, train_dirs: list, val_dir: str | os.PathLike, out_dir
 def load_part(part: Part, doc: dict, p: Path) -> PartNet:
     """The network of a model file's part entry (or of a part training checkpoint)."""
     model = net_from(doc, p, PartNet, PartConfig, part.what)
-    n = len(part.controls[part.sides[0]])
-    if model.cfg.n_controls != n:
-        raise PerfcapError(f"{p}: not {part.what} ({model.cfg.n_controls} controls a crop, not {n})")
+    if model.cfg.n_controls != part.per_crop:
+        raise PerfcapError(f"{p}: not {part.what} ({model.cfg.n_controls} controls a crop, not {part.per_crop})")
     return model
 
 
@@ -309,8 +321,7 @@ def attach_part(part: Part, rig: str | os.PathLike, ckpt: str | os.PathLike, out
     va = load_renders([val_dir])
     w, t = read_renders(part, model, va), truth(part, va)
     if part.flip:  # one floor for a control and its mirror's, as the reading is one for a face and its mirror
-        c = len(part.flip_map)
-        m = np.concatenate([part.flip_map + j * c for j in range(len(part.sides))])
+        m = np.concatenate([part.flip_map + j * part.per_crop for j in range(len(part.sides))])
         f = floors(np.concatenate([w, w[:, m]]), np.concatenate([t, t[:, m]]))
         f = f[np.minimum(np.arange(len(m)), m)]  # the pair's floor (the two sums differ only in rounding)
     else:
@@ -342,8 +353,7 @@ class PartReader:
         self.floor = np.asarray(dz, np.float32) if dz is not None and len(dz) == len(part.names) else None
         self.share = float(meta.get("share", 1.0))
         bf16 = cpu_has_fast_bf16() if bf16 is None else bf16
-        n = len(part.sides) * (2 if part.flip else 1)
-        self.net = inference_net(model, torch.zeros(n * batch, 1, self.size, self.size), bf16)
+        self.net = inference_net(model, torch.zeros(part.views * batch, 1, self.size, self.size), bf16)
 
     def inputs(self, rgb: np.ndarray, points: np.ndarray) -> np.ndarray:
         """The network's input ``[K, S, S]`` (:attr:`Part.sides` order) of ``rgb`` whose landmarks are

@@ -152,9 +152,10 @@ class RigTracker(Tracker):
         if self.names:
             from perfcap.face.parts import PARTS, PartReader
 
-            for key, use in (("eyes", eyes), ("mouth", mouth)):
-                if use and key in self.pkg:
-                    self.readers[key] = PartReader(PARTS[key], self.pkg[key], self.names, Path(model_path), PART_BATCH)
+            use = {"eyes": eyes, "mouth": mouth}
+            for key, part in PARTS.items():
+                if use[key] and key in self.pkg:
+                    self.readers[key] = PartReader(part, self.pkg[key], self.names, Path(model_path), PART_BATCH)
         self.last: tuple[np.ndarray, np.ndarray, Crop] | None = None
 
     @property

@@ -204,7 +204,9 @@ def negative_sample(size: int, aug: AugmentConfig, rng: np.random.Generator, fra
 def validate(model: RigNet, r: Renders, bf16: bool = False, floor: np.ndarray | None = None) -> dict:
     """Weights MAE, head rotation error (deg, in the view of the crop) and landmark error (crop units) on
     renders ``r``, each cropped around its true landmarks (the network's accuracy given a good crop);
-    ``floor``: the shipped per-control floors (:func:`dead_zone`) applied first."""
+    ``floor``: the shipped per-control floors (:func:`dead_zone`) applied first. The network is left in
+    the mode it came in (a training loop's stays in training, a tracker's in eval)."""
+    was = model.training
     model.eval()
     s = model.cfg.size
     rng = np.random.default_rng(0)
@@ -223,7 +225,7 @@ def validate(model: RigNet, r: Renders, bf16: bool = False, floor: np.ndarray | 
         rt = sixd_to_mat(np.stack([b[3] for b in batch]).astype(np.float64))
         rots.append(np.rad2deg(mat_angle(rp, rt)))
         pts_err.append(np.abs(p.float().numpy() - np.stack([b[1] for b in batch])).mean((1, 2)))
-    model.train()
+    model.train(was)
     mae, rot = np.concatenate(maes), np.concatenate(rots)
     return {"weights_mae": float(mae.mean()), "rotation_deg": float(rot.mean()),
             "rotation_deg_p90": float(np.percentile(rot, 90)), "points_l1": float(np.concatenate(pts_err).mean())}
@@ -349,9 +351,8 @@ def dead_zone(w: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def calibrate(model: RigNet, r: Renders) -> np.ndarray:
-    """The per-control floor ``[C]`` (from :data:`DEAD_ZONES`) that minimises the mean absolute error on
-    renders ``r`` (the validation renders, cropped from their true landmarks)."""
+def true_crop_weights(model: RigNet, r: Renders) -> np.ndarray:
+    """The network's weights ``[N, C]`` (no floors) on renders ``r``, each cropped from its true landmarks."""
     model.eval()
     rng = np.random.default_rng(0)
     ws = []
@@ -359,7 +360,13 @@ def calibrate(model: RigNet, r: Renders) -> np.ndarray:
         batch = [rig_sample(r, i, model.cfg.size, None, rng) for i in range(i0, min(len(r), i0 + 128))]
         _, _, wl, _ = model(torch.from_numpy(np.stack([b[0] for b in batch]))[:, None])
         ws.append(torch.sigmoid(wl.float()).numpy())
-    return floors(np.concatenate(ws), r.weights[: len(r)])
+    return np.concatenate(ws)
+
+
+def calibrate(model: RigNet, r: Renders) -> np.ndarray:
+    """The per-control floor ``[C]`` (from :data:`DEAD_ZONES`) that minimises the mean absolute error on
+    renders ``r`` (the validation renders, cropped from their true landmarks)."""
+    return floors(true_crop_weights(model, r), r.weights[: len(r)])
 
 
 def floors(w: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -367,9 +374,6 @@ def floors(w: np.ndarray, t: np.ndarray) -> np.ndarray:
     readings ``w [N, C]`` against the truth ``t [N, C]``."""
     err = np.stack([np.abs(dead_zone(w, np.full(w.shape[1], a)) - t).mean(0) for a in DEAD_ZONES])
     return DEAD_ZONES[err.argmin(0)].astype(np.float32)
-
-
-PART_KEYS = ("eyes", "mouth")  # a rig file's part networks (perfcap.face.parts.PARTS)
 
 
 def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = True,
@@ -380,8 +384,10 @@ def export_rig(ckpt: str | os.PathLike, out: str | os.PathLike, half: bool = Tru
     mouth networks and their floors join the file unchanged."""
     parts = {}
     if parts_from is not None:
+        from perfcap.face.parts import PARTS  # parts builds on this module
+
         src = load_checkpoint(parts_from, "a perfcap face rig model")
-        parts = {k: src[k] for k in PART_KEYS if k in src}
+        parts = {k: src[k] for k in PARTS if k in src}
     export_model(ckpt, out, half, "perfcap-face-rig", "a perfcap face rig training checkpoint")
     if val_dir is None and not parts:
         return Path(out)
