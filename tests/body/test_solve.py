@@ -133,3 +133,18 @@ def test_on_track_judges_scattered_frames_as_each_run_alone(cmu_slice):
     np.testing.assert_array_equal(m, miss[frames])
     assert not vis[list(frames).index(100), 5]  # the ghost
     assert vis[~m].mean() > 0.95  # the real samples around it stay
+
+
+def test_the_plans_configuration_check_runs_the_network_on_the_bone_frames_only(cmu_slice, monkeypatch):
+    """The check between the configuration network's offsets and the fit's compares marker fits on the
+    bone frames: the network's passes for it cover those frames, not the whole plan sample."""
+    from perfcap.body import solve as S
+    from perfcap.body.c3d import TakeFrames
+
+    _, part = cmu_slice
+    seen, run = [], S.run_network
+    monkeypatch.setattr(S, "run_network", lambda solver, x, *a, **k: (seen.append(len(x)), run(solver, x, *a, **k))[1])
+    cfg = S.SolveConfig(plan_frames=200, bone_frames=50)
+    plan = S.plan_take(load_solver(), TakeFrames(part.positions, part.missing), part.rate_hz, cfg)
+    assert seen == [200, 50, 50]  # the first pass on the plan's sample, then one pass per configuration tried
+    assert np.isfinite(plan.config).all() and (plan.skeleton.bone_lengths() > 0).sum() > 15

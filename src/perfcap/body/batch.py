@@ -52,7 +52,9 @@ def _load(model, actor, cfg_dict, layout, threads):
     from perfcap.body.actor import read_actor
     from perfcap.body.layout import read_layout
     from perfcap.body.solve import SolveConfig, load_solver
+    from perfcap.config import keep_freed_memory
 
+    keep_freed_memory()
     if threads:
         torch.set_num_threads(threads)
     solver = load_solver(model)

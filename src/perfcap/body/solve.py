@@ -599,10 +599,11 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
     x_b, inl_b = x_idx[b], inl.numpy()[b]
     kw = {**_refine_kw(cfg, rate_hz), "step": 1, "smooth_frames": 1, "ref_frames": 1}
 
-    def sample_fit(z: np.ndarray, g_rot: np.ndarray, g_pos: np.ndarray):
-        """The network's bone lengths and one marker fit of its pose on the bone frames."""
+    def sample_fit(z: np.ndarray, g_rot: np.ndarray, g_pos: np.ndarray, at=b):
+        """The network's bone lengths and one marker fit of its pose on the bone frames (``at``: where
+        they lie in ``g_rot``, ``g_pos``)."""
         skel = actor_skeleton(solver.skeleton, g_pos, solver.root_joint)
-        local, root_pos, _, _ = ik(skel, g_rot[b], g_pos[b], solver.root_joint)
+        local, root_pos, _, _ = ik(skel, g_rot[at], g_pos[at], solver.root_joint)
         return skel, refine_pose(skel, solver.layout, z, local, root_pos, x_b, inl_b, solver.root_joint, **kw)
 
     frame: dict = {}
@@ -619,8 +620,10 @@ def plan_take(solver: LoadedSolver, take: TakeFrames, rate_hz: float, cfg: Solve
         after_fit = len(tried) > 1 and cfg.refine and cfg.calibrate_check_by == "marker_fit"
         best = None
         for z in tried:
-            r, p = _raw_solve(solver, x, inl, reference, z, bf16, batch=cfg.network_batch)
-            fit = sample_fit(z, r, p) if after_fit else None  # (skeleton, (local_rot, root_pos))
+            # A check by marker fit reads the bone frames only: the network runs on those alone.
+            on = b if after_fit else slice(None)
+            r, p = _raw_solve(solver, x[on], inl[on], reference, z, bf16, batch=cfg.network_batch)
+            fit = sample_fit(z, r, p, at=slice(None)) if after_fit else None  # (skeleton, (local_rot, root_pos))
             if fit is not None:
                 sk, (lr, rp) = fit
                 gr, gp = fk(lr, local_positions(sk.offsets, rp, solver.root_joint), sk.parents)

@@ -64,7 +64,11 @@ def _solve_config(args: argparse.Namespace):
 
 
 def _threads(args: argparse.Namespace) -> None:
+    """``--threads``, and malloc set to reuse the solve's freed tensors (:func:`perfcap.config.keep_freed_memory`)."""
+    from perfcap.config import keep_freed_memory
+
     threads(args.threads)
+    keep_freed_memory()
 
 
 def _inputs(args: argparse.Namespace, *names: str) -> None:
