@@ -70,6 +70,20 @@ def test_cmvn_removes_a_microphone_colouring():
     assert norm < 0.35 * raw, (float(norm), float(raw))
 
 
+def test_window_sum_is_the_centred_sum_with_zeros_beyond_the_ends():
+    from perfcap.speech.model import window_sum
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 20.0, (2, 3, 6000))  # an hour-long block's scale: a float32 running sum would drift
+    for window in (1, 5, 201):
+        want = np.stack([[np.convolve(row, np.ones(window), "same") for row in ch] for ch in x])
+        got = window_sum(torch.as_tensor(x, dtype=torch.float32), window).numpy()
+        assert got.dtype == np.float32 and got.shape == x.shape
+        np.testing.assert_allclose(got, want, atol=1e-3 * window ** 0.5)
+    short = window_sum(torch.ones(1, 1, 3), 201)  # a window longer than the block: every frame sees all
+    assert short.tolist() == [[[3.0, 3.0, 3.0]]]
+
+
 def _heldout(text, voice):
     a, sr, ph = phonemes.espeak_synth(text, voice, rate=160)
     a = audio.resample(a, sr)

@@ -68,10 +68,19 @@ def local_cmvn(feats: torch.Tensor, window: int) -> torch.Tensor:
     peak = F.max_pool1d(c0, window, stride=1, padding=h)
     w = (c0 > peak - SPEECH_RANGE).to(x.dtype)
     ceps = x[:, 1:13]
-    num = F.avg_pool1d(ceps * w, window, stride=1, padding=h, count_include_pad=True)
-    den = F.avg_pool1d(w, window, stride=1, padding=h, count_include_pad=True)
-    ceps = ceps - num / den.clamp_min(1e-6)
+    # a window with no speech frame has num = 0: its cepstra stay as they are
+    ceps = ceps - window_sum(ceps * w, window) / window_sum(w, window).clamp_min(1.0)
     return torch.cat([c0 - peak, ceps, x[:, 13:]], 1).transpose(1, 2)
+
+
+def window_sum(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Sum of ``x [B, C, T]`` over a centred ``window`` (frames, odd), zeros beyond the ends: a difference
+    of running sums (float64, so a long block keeps its precision), one pass whatever the window, where
+    ``avg_pool1d`` reads every frame ``window`` times."""
+    h, t = window // 2, x.shape[-1]
+    run = F.pad(x.double().cumsum(-1), (1, 0))  # run[..., k] = sum of the first k frames
+    i = torch.arange(t)
+    return (run[..., (i + h + 1).clamp_max(t)] - run[..., (i - h).clamp_min(0)]).to(x.dtype)
 
 
 class Block(nn.Module):
