@@ -110,6 +110,31 @@ def test_calibrated_actor_is_reused_by_solve(cmu, tmp_path, capsys):
     assert main(["body", "solve", str(cmu[1]), "-o", str(tmp_path / "c.bvh"), "--actor", str(tmp_path / "junk.json")]) == 2
 
 
+def test_an_actor_is_calibrated_on_several_takes_together(cmu, tmp_path, capsys):
+    from perfcap.body.c3d import JoinedFrames, TakeFrames
+
+    # The joined take reads as the takes laid end to end, whatever range is asked.
+    a, b = (read_markers(p) for p in cmu)
+    joined = JoinedFrames([TakeFrames(a.positions, a.missing), TakeFrames(b.positions, b.missing)])
+    whole = np.concatenate([a.positions, b.positions])
+    assert len(joined) == 300
+    for lo, hi in ((0, 300), (170, 190), (180, 181), (0, 10), (290, 400)):
+        np.testing.assert_array_equal(joined.read(lo, hi)[0], whole[lo:min(hi, 300)])
+    actor = tmp_path / "actor.json"
+    assert main(["body", "calibrate", str(cmu[0]), str(cmu[1]), "-o", str(actor), "--no-refine"]) == 0
+    doc = json.loads(actor.read_text())
+    assert doc["frames"] == 300 and str(cmu[1]) in doc["source"]
+    assert main(["body", "solve", str(cmu[1]), "-o", str(tmp_path / "s.bvh"), "--actor", str(actor)]) == 0
+    # A take of another rate is one clear error naming it, and nothing is written.
+    slow = tmp_path / "slow.npz"
+    write_markers(slow, MarkerTake(b.names, b.positions[::2], b.missing[::2], b.rate_hz / 2))
+    capsys.readouterr()
+    assert main(["body", "calibrate", str(cmu[0]), str(slow), "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert "slow.npz" in err and "120 Hz" in err and "Traceback" not in err
+    assert not (tmp_path / "x.json").exists()
+
+
 def test_solve_batch_skips_done_takes_and_reports_a_broken_one(cmu, tmp_path, capsys):
     broken = tmp_path / "broken.c3d"
     broken.write_bytes(cmu[0].read_bytes()[:40])

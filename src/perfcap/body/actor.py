@@ -12,7 +12,7 @@ again with them, and the limb lengths are fitted to the markers after a marker f
 
 File format (JSON, ``"format": "perfcap-actor/1"``): ``markers`` (names, in the model's order),
 ``joints`` (skeleton joint names), ``offsets`` ``[M][K][3]`` cm (the influences of the model's layout),
-``bone_offsets`` ``[J][3]`` cm (the skeleton's rest offsets), ``source`` (the take it was calibrated
+``bone_offsets`` ``[J][3]`` cm (the skeleton's rest offsets), ``source`` (the take or takes it was calibrated
 on), ``frames`` and ``rate_hz``.
 """
 
@@ -36,7 +36,7 @@ FORMAT = "perfcap-actor/1"
 class Actor:
     config: np.ndarray  # [M, K, 3] cm, marker offsets in the model layout's influences
     skeleton: Skeleton  # the actor's skeleton (the model's joints, this actor's bone lengths)
-    source: str = ""  # the take it was calibrated on
+    source: str = ""  # the take(s) it was calibrated on, comma-separated
     frames: int = 0
     rate_hz: float = 0.0
 

@@ -576,6 +576,43 @@ class TakeFrames:
         return self.positions[start:stop], self.missing[start:stop]
 
 
+class JoinedFrames(TakeFrames):
+    """Takes laid end to end as one, each read on demand from its own :class:`TakeFrames`: what an actor
+    is calibrated on from several takes of one capture day (:func:`perfcap.body.actor.calibrate_actor`)."""
+
+    def __init__(self, parts: list[TakeFrames]):
+        self.parts = list(parts)
+        self.starts = np.cumsum([0] + [len(t) for t in self.parts])  # [P + 1] first frame of each part
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def read(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        stop = min(stop, len(self))
+        ps, ms = [], []
+        for t, s0, s1 in zip(self.parts, self.starts[:-1], self.starts[1:]):
+            a, b = max(start, s0), min(stop, s1)
+            if a < b:
+                p, m = t.read(int(a - s0), int(b - s0))
+                ps.append(p)
+                ms.append(m)
+        if not ps:
+            p, m = self.parts[0].read(0, 0)
+            return p, m
+        return np.concatenate(ps), np.concatenate(ms)
+
+
+def join_takes(takes: list[tuple[TakeFrames, float]], names: list = ()) -> tuple[TakeFrames, float]:
+    """``(take, rate_hz)`` pairs as one take (:class:`JoinedFrames`) and its rate; takes of another rate
+    are a user error naming them (``names``: the takes' files, for the message)."""
+    rate = takes[0][1]
+    other = [str(n) for n, (_, r) in zip(names or range(len(takes)), takes) if abs(r - rate) > 1e-3]
+    if other:
+        raise PerfcapError(f"takes calibrated together must share a frame rate: {', '.join(other)} not at "
+                           f"{rate:g} Hz like the first")
+    return (takes[0][0] if len(takes) == 1 else JoinedFrames([t for t, _ in takes])), rate
+
+
 class C3dFrames(TakeFrames):
     """A C3D take read frame range by frame range from disk, in a model layout's marker order: what
     ``perfcap body solve`` streams an hours-long take from, holding one chunk of it at a time.

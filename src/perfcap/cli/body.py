@@ -167,17 +167,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from perfcap.anim.io import check_output
     from perfcap.body.actor import calibrate_actor, write_actor
 
-    _inputs(args, "take", "model", "layout", "config")
+    for t in args.takes:
+        require_file(t)
+    _inputs(args, "model", "layout", "config")
     check_suffix(args.output, JSON)
-    check_output(args.output, [args.take])
+    check_output(args.output, args.takes)
     cfg = _solve_config(args)
     _threads(args)
     solver = _loaded(args)
-    from perfcap.body.c3d import take_frames
+    from perfcap.body.c3d import join_takes, take_frames
 
-    take, rate_hz = take_frames(args.take, solver.layout, args.up)
-    actor = calibrate_actor(solver, take, None, rate_hz, cfg, source=str(args.take))
-    write_actor(args.output, actor, solver.layout.names, inputs=[args.take])
+    take, rate_hz = join_takes([take_frames(t, solver.layout, args.up) for t in args.takes], args.takes)
+    actor = calibrate_actor(solver, take, None, rate_hz, cfg, source=", ".join(map(str, args.takes)))
+    write_actor(args.output, actor, solver.layout.names, inputs=args.takes)
     import numpy as np
 
     moved = np.linalg.norm(actor.config - solver.layout.offsets, axis=-1)[solver.layout.weights > 0]
@@ -330,8 +332,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_report(p, "also write a JSON report (marker reconstruction error, samples used, settings) here (.json)")
     p.set_defaults(func=cmd_solve)
 
-    p = bs.add_parser("calibrate", help="measure an actor's marker offsets and bone lengths on one take")
-    p.add_argument("take", help="a take of the actor (a range-of-motion take is best): .c3d, .trc, .csv or .npz")
+    p = bs.add_parser("calibrate", help="measure an actor's marker offsets and bone lengths on one or more takes")
+    p.add_argument("takes", nargs="+", metavar="take",
+                   help="takes of the actor, one rate (a range-of-motion take is best; several are calibrated "
+                        "on together): .c3d, .trc, .csv or .npz")
     add_output(p, "actor profile to write (.json)", required=True)
     _solve_args(p)
     p.set_defaults(func=cmd_calibrate)
