@@ -29,6 +29,8 @@ import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[2]))
 from perfcap.speech import infer, export
+from perfcap.config import keep_freed_memory
+keep_freed_memory()  # as perfcap speech animate does
 ru0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
 c = infer.animate_file(sys.argv[1], fps=30, bf16=sys.argv[4] == "bf16")

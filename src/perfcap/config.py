@@ -93,7 +93,8 @@ def keep_freed_memory(trim_mb: int = 1024, top_pad_mb: int = 64) -> bool:
     Measured on the 1-minute 120 Hz take of ``benchmarks/body_day.py`` (``perfcap body solve``, AMD EPYC
     with AVX2 only, 2 threads, fp32, ``farm-bench -n 6`` paired with the code before): system time 1.16 ->
     0.53 s, wall 0.91x, peak memory 568 -> 643 MB; the same BVH. Returns False (and changes nothing)
-    where the C library is not glibc."""
+    where the C library is not glibc. Called by the commands that run a network over a long input (the body
+    solves, ``perfcap speech animate``); not by training, whose hours of allocations are better returned."""
     import ctypes
     import ctypes.util
 

@@ -89,9 +89,11 @@ def _curves_for(a):
 
 
 def cmd_animate(a) -> int:
+    from perfcap.config import keep_freed_memory
     from perfcap.speech import export, rules
 
     _source_inputs(a)
+    keep_freed_memory()  # the U-Net's blocks reuse the freed memory of the last: 0.87x wall on an hour
     if a.format is None:
         check_suffix(a.output, export.SUFFIX_FORMATS, "or give --format")
     if a.cues:
