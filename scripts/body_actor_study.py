@@ -57,7 +57,7 @@ def main() -> None:
     held = set(E.held_out_take_names(None, None, "val")) | set(E.held_out_take_names(None, None, "test"))
     root = shared_path("data", "mocap", "bandai-namco")
     rom = [str(root / n.split("_")[0] / f"{n}.bvh.gz") for n in ROM if n not in held]
-    plan, calibration = E._deal_actors(E.find_takes(E.held_out_take_names(None, None, a.split)), layout, 4, 0)
+    plan, calibration = E.deal_actors(E.find_takes(E.held_out_take_names(None, None, a.split)), layout, 4, 0)
     groups: dict[int, list] = {}
     for p, z, s, g in plan:
         groups.setdefault(g, []).append((p, z, s))

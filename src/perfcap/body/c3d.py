@@ -596,10 +596,7 @@ class JoinedFrames(TakeFrames):
                 p, m = t.read(int(a - s0), int(b - s0))
                 ps.append(p)
                 ms.append(m)
-        if not ps:
-            p, m = self.parts[0].read(0, 0)
-            return p, m
-        return np.concatenate(ps), np.concatenate(ms)
+        return (np.concatenate(ps), np.concatenate(ms)) if ps else self.parts[0].read(0, 0)
 
 
 def join_takes(takes: list[tuple[TakeFrames, float]], names: list = ()) -> tuple[TakeFrames, float]:

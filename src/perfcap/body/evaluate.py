@@ -240,7 +240,7 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
     plan: list[tuple[str, np.ndarray | None, np.ndarray | None, int]] = [(p, None, None, -1) for p in paths]
     calibration: dict[int, str] = {}
     if actor_takes > 1:
-        plan, calibration = _deal_actors(paths, layout, actor_takes, seed)
+        plan, calibration = deal_actors(paths, layout, actor_takes, seed)
 
     takes, errs = [], []
     solve_s, frames = 0.0, 0
@@ -312,7 +312,7 @@ def evaluate_takes(paths: list[str], solver: str = "neural", noise: str = "paper
     return report
 
 
-def _deal_actors(paths: list[str], layout: Layout, per_actor: int, seed: int):
+def deal_actors(paths: list[str], layout: Layout, per_actor: int, seed: int):
     """Deal takes to actors of ``per_actor`` takes (seeded): each actor one sampled configuration and
     proportions, calibrated on its longest take. Returns the plan ``[(path, config, scale, actor)]`` and
     ``{actor: calibration path}``; a last actor of one take joins the one before."""

@@ -72,10 +72,12 @@ def _threads(args: argparse.Namespace) -> None:
 
 
 def _inputs(args: argparse.Namespace, *names: str) -> None:
-    """The one missing-file error for each input file given (before any model is loaded)."""
+    """The one missing-file error for each input file given (before any model is loaded); an argument may
+    hold one file or a list of them."""
     for n in names:
-        if getattr(args, n, None):
-            require_file(getattr(args, n))
+        value = getattr(args, n, None)
+        for path in value if isinstance(value, list) else [value] if value else []:
+            require_file(path)
 
 
 def _loaded(args: argparse.Namespace):
@@ -167,9 +169,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from perfcap.anim.io import check_output
     from perfcap.body.actor import calibrate_actor, write_actor
 
-    for t in args.takes:
-        require_file(t)
-    _inputs(args, "model", "layout", "config")
+    _inputs(args, "takes", "model", "layout", "config")
     check_suffix(args.output, JSON)
     check_output(args.output, args.takes)
     cfg = _solve_config(args)
